@@ -13,10 +13,12 @@
 pub mod convert;
 pub mod filter;
 pub mod grid;
+pub mod image;
 pub mod pose;
 pub mod recording;
 pub mod resample;
 
+pub use convert::LayerEncoding;
 pub use grid::{GridError, GridGeometry, GridMap, Layer, LayerKind, MapFrame};
 pub use pose::PlanarPose;
 pub use resample::Interpolation;

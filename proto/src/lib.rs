@@ -50,7 +50,9 @@ pub enum ProtoError {
     )]
     UnknownMessage(String),
     /// A file imports a dependency that is not in the set.
-    #[error("schema file `{file}` imports `{dependency}`, which is missing from the descriptor set")]
+    #[error(
+        "schema file `{file}` imports `{dependency}`, which is missing from the descriptor set"
+    )]
     MissingDependency {
         /// The importing file.
         file: String,
@@ -233,7 +235,13 @@ mod tests {
 
     #[test]
     fn timestamps_round_trip() {
-        for n in [0u64, 1, 999_999_999, 1_000_000_000, 1_765_000_000_123_456_789] {
+        for n in [
+            0u64,
+            1,
+            999_999_999,
+            1_000_000_000,
+            1_765_000_000_123_456_789,
+        ] {
             assert_eq!(timestamp_to_nanos(&timestamp_from_nanos(n)), Some(n));
         }
         assert_eq!(

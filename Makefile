@@ -1,0 +1,55 @@
+# RoadRunner Fleet: every entry point sets itself up on a fresh machine (Rust toolchain and
+# Python 3 are the only prerequisites).
+#
+#   make demo    the main job
+#   make test    everything CI checks (.ci/run calls it)
+#   make bench   the benchmarks, printed as tables (record results in BENCHMARKS.md)
+
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+VENV       := $(CURDIR)/.venv
+SETUP_STAMP := $(VENV)/.rr-setup-stamp
+
+# tch/torch-sys take libtorch from the project venv's torch package (torch==2.13.0, the version
+# tch 0.26 checks for); the venv's python must come first on PATH for that lookup.
+export LIBTORCH_USE_PYTORCH := 1
+export PATH := $(VENV)/bin:$(PATH)
+export RR_PYTHON := $(VENV)/bin/python
+export CARGO_TERM_COLOR ?= always
+
+DEMO_OUT ?= $(CURDIR)/out/demo
+
+.PHONY: help setup build test lint unit demo bench clean distclean
+
+help:
+	@echo "make demo | make test | make bench | make build | make clean"
+
+$(SETUP_STAMP): requirements.txt requirements.lock scripts/setup-python
+	scripts/setup-python
+
+setup: $(SETUP_STAMP)
+
+build: setup
+	cargo build --release --workspace --bins
+
+lint: setup
+	cargo fmt --all -- --check
+	cargo clippy --workspace --all-targets --locked -- -D warnings
+
+unit: setup
+	cargo test --workspace --locked
+
+test: lint unit
+
+demo: setup
+	cargo run --release --locked -p rr-gridmap --bin rr-recording -- demo --out $(DEMO_OUT)
+
+bench: setup
+	cargo bench --locked -p rr-gridmap
+
+clean:
+	cargo clean
+
+distclean: clean
+	rm -rf $(VENV) out
