@@ -46,7 +46,7 @@ demo: setup
 	cargo run --release --locked -p rr-gridmap --bin rr-recording -- demo --out $(DEMO_OUT)
 
 bench: setup
-	cargo bench --locked -p rr-gridmap
+	cargo bench --locked -p rr-gridmap --benches
 
 clean:
 	cargo clean

@@ -59,42 +59,21 @@ impl CellAffine {
 /// source rows and misses cache on nearly every cell).
 const TILE: usize = 32;
 
-/// Marks a target cell whose nearest source cell lies outside the source grid.
+/// Marks a target cell whose nearest source cell lies outside the source grid (and, for
+/// `TileTaps::base`, a cell that needs the border path).
 const OUTSIDE: u32 = u32::MAX;
 
-/// A tile's source lookups, computed once and applied to every layer.
+/// A tile's source lookups in tile row-major order, computed once and applied to every layer.
 struct TileTaps {
-    /// Target cell index of each tile cell.
-    target: Vec<u32>,
-    /// Nearest source cell (or OUTSIDE).
+    /// Nearest source cell of each tile cell, or OUTSIDE.
     nearest: Vec<u32>,
-    /// Bilinear only: top-left neighbour index, or OUTSIDE when some neighbour is off-grid.
+    /// Bilinear only: top-left neighbour index, or OUTSIDE when not all four neighbours are
+    /// inside the grid (then `coords` drives the border path).
     base: Vec<u32>,
     /// Bilinear only: fractional offsets towards the next column and row.
     frac: Vec<(f32, f32)>,
-    /// Bilinear only: continuous source coordinates for the border path.
+    /// Bilinear only: continuous source coordinates shifted onto cell centres.
     coords: Vec<(f64, f64)>,
-}
-
-impl TileTaps {
-    fn new() -> Self {
-        let n = TILE * TILE;
-        Self {
-            target: Vec::with_capacity(n),
-            nearest: Vec::with_capacity(n),
-            base: Vec::with_capacity(n),
-            frac: Vec::with_capacity(n),
-            coords: Vec::with_capacity(n),
-        }
-    }
-
-    fn clear(&mut self) {
-        self.target.clear();
-        self.nearest.clear();
-        self.base.clear();
-        self.frac.clear();
-        self.coords.clear();
-    }
 }
 
 fn resample_layers(
@@ -109,44 +88,66 @@ fn resample_layers(
     let (scols, srows) = (src.cols(), src.rows());
     let (rows, cols) = (dst.rows(), dst.cols());
     let bilinear = interpolation == Interpolation::Bilinear;
-    let mut taps = TileTaps::new();
+    let n = TILE * TILE;
+    let mut taps = TileTaps {
+        nearest: Vec::with_capacity(n),
+        base: Vec::with_capacity(n),
+        frac: Vec::with_capacity(n),
+        coords: Vec::with_capacity(n),
+    };
     for tr in (0..rows).step_by(TILE) {
+        let tile_rows = TILE.min(rows - tr);
         for tc in (0..cols).step_by(TILE) {
-            taps.clear();
-            for r in tr..(tr + TILE).min(rows) {
+            let w = TILE.min(cols - tc);
+            taps.nearest.clear();
+            taps.base.clear();
+            taps.frac.clear();
+            taps.coords.clear();
+            for r in tr..tr + tile_rows {
                 let (mut cs, mut rs) = aff.at(r, tc);
-                for c in tc..(tc + TILE).min(cols) {
-                    if cs >= 0.0 && rs >= 0.0 && cs < sc && rs < sr {
-                        taps.target.push((r * cols + c) as u32);
-                        taps.nearest
-                            .push((rs as usize * scols + cs as usize) as u32);
-                        if bilinear {
-                            // Cell centres sit at integer + 0.5; shift them onto integers.
-                            let (u, v) = (cs - 0.5, rs - 0.5);
-                            let (c0, r0) = (u.floor(), v.floor());
-                            taps.frac.push(((u - c0) as f32, (v - r0) as f32));
-                            let interior = c0 >= 0.0
-                                && r0 >= 0.0
-                                && (c0 as usize) + 1 < scols
-                                && (r0 as usize) + 1 < srows;
-                            taps.base.push(if interior {
-                                (r0 as usize * scols + c0 as usize) as u32
-                            } else {
-                                OUTSIDE
-                            });
-                            taps.coords.push((u, v));
-                        }
+                for _ in 0..w {
+                    let inside = cs >= 0.0 && rs >= 0.0 && cs < sc && rs < sr;
+                    taps.nearest.push(if inside {
+                        (rs as usize * scols + cs as usize) as u32
+                    } else {
+                        OUTSIDE
+                    });
+                    if bilinear {
+                        // Cell centres sit at integer + 0.5; shift them onto integers.
+                        let (u, v) = (cs - 0.5, rs - 0.5);
+                        let (c0, r0) = (u.floor(), v.floor());
+                        taps.frac.push(((u - c0) as f32, (v - r0) as f32));
+                        let interior = inside
+                            && c0 >= 0.0
+                            && r0 >= 0.0
+                            && (c0 as usize) + 1 < scols
+                            && (r0 as usize) + 1 < srows;
+                        taps.base.push(if interior {
+                            (r0 as usize * scols + c0 as usize) as u32
+                        } else {
+                            OUTSIDE
+                        });
+                        taps.coords.push((u, v));
                     }
                     cs += aff.dc.0;
                     rs += aff.dc.1;
                 }
             }
             for ((data, dz), out) in inputs.iter().zip(outputs.iter_mut()) {
-                if bilinear {
-                    apply_bilinear(&taps, data, *dz, scols, srows, out);
-                } else {
-                    for (&t, &j) in taps.target.iter().zip(&taps.nearest) {
-                        out[t as usize] = data[j as usize] + dz;
+                for k in 0..tile_rows {
+                    let start = (tr + k) * cols + tc;
+                    let row = &mut out[start..start + w];
+                    let span = k * w..(k + 1) * w;
+                    if bilinear {
+                        apply_bilinear(&taps, span, data, *dz, scols, srows, row);
+                    } else {
+                        for (o, &j) in row.iter_mut().zip(&taps.nearest[span]) {
+                            *o = if j == OUTSIDE {
+                                f32::NAN
+                            } else {
+                                data[j as usize] + dz
+                            };
+                        }
                     }
                 }
             }
@@ -156,13 +157,19 @@ fn resample_layers(
 
 fn apply_bilinear(
     taps: &TileTaps,
+    span: std::ops::Range<usize>,
     data: &[f32],
     dz: f32,
     scols: usize,
     srows: usize,
-    out: &mut [f32],
+    row: &mut [f32],
 ) {
-    for k in 0..taps.target.len() {
+    for (o, k) in row.iter_mut().zip(span) {
+        let nearest = taps.nearest[k];
+        if nearest == OUTSIDE {
+            *o = f32::NAN;
+            continue;
+        }
         let (fx, fy) = taps.frac[k];
         let w = [
             (1.0 - fx) * (1.0 - fy),
@@ -170,9 +177,9 @@ fn apply_bilinear(
             (1.0 - fx) * fy,
             fx * fy,
         ];
-        let nearest = data[taps.nearest[k] as usize];
+        let nearest = data[nearest as usize];
         let base = taps.base[k];
-        let value = if base != OUTSIDE {
+        *o = if base != OUTSIDE {
             let j = base as usize;
             let n = [data[j], data[j + 1], data[j + scols], data[j + scols + 1]];
             let sum = w[0] * n[0] + w[1] * n[1] + w[2] * n[2] + w[3] * n[3];
@@ -195,7 +202,6 @@ fn apply_bilinear(
             }
             known_average(&n, &w, nearest, dz)
         };
-        out[taps.target[k] as usize] = value;
     }
 }
 
@@ -222,8 +228,9 @@ impl GridMap {
     pub fn resample(&self, target: &GridGeometry, interpolation: Interpolation) -> GridMap {
         let mut out = GridMap::new(*target, self.timestamp_ns());
         for layer in self.layers() {
-            // Names come from a map that already has them unique, so this cannot fail.
-            let added = out.add_layer(layer.name(), layer.kind(), f32::NAN);
+            // Names come from a map that already has them unique, so this cannot fail. Zeroed
+            // pages come cheaply from the allocator and every cell is overwritten anyway.
+            let added = out.add_layer(layer.name(), layer.kind(), 0.0);
             debug_assert!(added.is_ok());
         }
         self.resample_layers_into(&mut out, interpolation);
@@ -252,9 +259,8 @@ impl GridMap {
                     0.0
                 };
                 inputs.push((input.data(), shift));
-                let data = layer.data_mut();
-                data.fill(f32::NAN);
-                outputs.push(data);
+                // Every cell is written below (NaN where there is no source).
+                outputs.push(layer.data_mut());
             }
         }
         resample_layers(&src, &dst, interpolation, &inputs, &mut outputs);
