@@ -435,6 +435,22 @@ impl RecordingWriter {
         result
     }
 
+    /// Writes a named metadata record of string pairs (e.g. the simulator's world, seed and
+    /// preset); readers list it in [`RecordingInfo::metadata`]. Closes the current chunk.
+    pub fn write_metadata(
+        &mut self,
+        name: &str,
+        entries: &BTreeMap<String, String>,
+    ) -> Result<(), RecordingError> {
+        let temp_path = &self.temp_path;
+        let mcap = self.mcap.as_mut().ok_or_else(|| closed_error(temp_path))?;
+        mcap.write_metadata(&mcap::records::Metadata {
+            name: name.to_string(),
+            metadata: entries.clone(),
+        })
+        .map_err(|e| RecordingError::mcap("write metadata to", temp_path, e))
+    }
+
     /// Appends an already-encoded protobuf message of type `schema_name` (a full type name that
     /// rr-proto defines, e.g. `foxglove.Grid`) to `topic`.
     pub fn write_raw(
@@ -699,6 +715,8 @@ pub struct RecordingInfo {
     pub channels: Vec<ChannelInfo>,
     /// Schemas, sorted by name then id.
     pub schemas: Vec<SchemaInfo>,
+    /// Metadata records (name, string pairs) in file order; empty for a recovered file.
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
 }
 
 impl RecordingInfo {
@@ -1300,6 +1318,7 @@ impl RecordingReader {
             ),
             None => (0, None),
         };
+        let metadata = read_metadata(&file, &path, file_len, &summary.metadata_indexes)?;
         let info = RecordingInfo {
             path: path.clone(),
             file_bytes: file_len,
@@ -1308,6 +1327,7 @@ impl RecordingReader {
             time_range,
             channels: channel_infos,
             schemas,
+            metadata,
         };
         let mut reader = Self {
             path,
@@ -1382,6 +1402,7 @@ impl RecordingReader {
             time_range: scan.time_range,
             channels: channel_infos,
             schemas,
+            metadata: Vec::new(),
         };
         Self {
             path,
@@ -1546,6 +1567,56 @@ fn open_file(path: &Path) -> Result<(File, u64), RecordingError> {
 }
 
 #[cfg(unix)]
+/// Reads the metadata records the summary indexes, checking every offset against the file.
+fn read_metadata(
+    file: &File,
+    path: &Path,
+    file_len: u64,
+    indexes: &[mcap::records::MetadataIndex],
+) -> Result<Vec<(String, BTreeMap<String, String>)>, RecordingError> {
+    let corrupt = |detail: String| RecordingError::Corrupt {
+        path: path.to_path_buf(),
+        detail,
+    };
+    let mut out = Vec::with_capacity(indexes.len());
+    for index in indexes {
+        let fits = index.length >= 9
+            && index.length <= MAX_RECORD_BYTES
+            && index
+                .offset
+                .checked_add(index.length)
+                .is_some_and(|end| end <= file_len);
+        if !fits {
+            return Err(corrupt(format!(
+                "the metadata index `{}` points at bytes {}..+{} of a {file_len}-byte file",
+                index.name, index.offset, index.length
+            )));
+        }
+        let mut buf = vec![0u8; index.length as usize];
+        read_exact_at(file, &mut buf, index.offset).map_err(|source| RecordingError::Io {
+            action: "read metadata from",
+            path: path.to_path_buf(),
+            source,
+        })?;
+        if buf[0] != op::METADATA {
+            return Err(corrupt(format!(
+                "the metadata index `{}` points at a record with opcode {:#04x}",
+                index.name, buf[0]
+            )));
+        }
+        match mcap::parse_record(op::METADATA, &buf[9..]) {
+            Ok(mcap::records::Record::Metadata(m)) => out.push((m.name, m.metadata)),
+            Ok(_) | Err(_) => {
+                return Err(corrupt(format!(
+                    "the metadata record `{}` at byte {} does not parse",
+                    index.name, index.offset
+                )));
+            }
+        }
+    }
+    Ok(out)
+}
+
 fn read_exact_at(file: &File, buf: &mut [u8], offset: u64) -> io::Result<()> {
     // Positional reads leave the shared file cursor alone, so several iterators (or threads)
     // can read one reader at once.
@@ -2262,6 +2333,28 @@ impl<'a> ByteReader<'a> {
         let len = self.u32()?;
         let bytes = self.take(u64::from(len))?;
         String::from_utf8(bytes.to_vec()).map_err(|_| "a string field is not UTF-8".to_string())
+    }
+}
+
+#[cfg(test)]
+mod metadata_tests {
+    use super::*;
+
+    #[test]
+    fn metadata_round_trips() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("meta.mcap");
+        let mut w = RecordingWriter::create(&path, WriterOptions::default()).unwrap();
+        let entries: BTreeMap<String, String> = [("world", "oak-savanna:7"), ("preset", "cpu")]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        w.write_metadata("rr-sim", &entries).unwrap();
+        w.write_raw("/t", "foxglove.Vector2", 5, 5, &[]).unwrap();
+        w.finish().unwrap();
+        let r = RecordingReader::open(&path).unwrap();
+        assert_eq!(r.info().metadata, vec![("rr-sim".to_string(), entries)]);
+        assert_eq!(r.info().message_count, 1);
     }
 }
 
