@@ -715,8 +715,17 @@ pub struct RecordingInfo {
     pub channels: Vec<ChannelInfo>,
     /// Schemas, sorted by name then id.
     pub schemas: Vec<SchemaInfo>,
-    /// Metadata records (name, string pairs) in file order; empty for a recovered file.
-    pub metadata: Vec<(String, BTreeMap<String, String>)>,
+    /// Metadata records in file order; empty for a recovered file.
+    pub metadata: Vec<MetadataRecord>,
+}
+
+/// A named set of string pairs stored in a recording (e.g. the simulator's world and preset).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MetadataRecord {
+    /// Record name, e.g. `rr-sim`.
+    pub name: String,
+    /// The pairs.
+    pub entries: BTreeMap<String, String>,
 }
 
 impl RecordingInfo {
@@ -1573,7 +1582,7 @@ fn read_metadata(
     path: &Path,
     file_len: u64,
     indexes: &[mcap::records::MetadataIndex],
-) -> Result<Vec<(String, BTreeMap<String, String>)>, RecordingError> {
+) -> Result<Vec<MetadataRecord>, RecordingError> {
     let corrupt = |detail: String| RecordingError::Corrupt {
         path: path.to_path_buf(),
         detail,
@@ -1605,7 +1614,10 @@ fn read_metadata(
             )));
         }
         match mcap::parse_record(op::METADATA, &buf[9..]) {
-            Ok(mcap::records::Record::Metadata(m)) => out.push((m.name, m.metadata)),
+            Ok(mcap::records::Record::Metadata(m)) => out.push(MetadataRecord {
+                name: m.name,
+                entries: m.metadata,
+            }),
             Ok(_) | Err(_) => {
                 return Err(corrupt(format!(
                     "the metadata record `{}` at byte {} does not parse",
@@ -2353,7 +2365,13 @@ mod metadata_tests {
         w.write_raw("/t", "foxglove.Vector2", 5, 5, &[]).unwrap();
         w.finish().unwrap();
         let r = RecordingReader::open(&path).unwrap();
-        assert_eq!(r.info().metadata, vec![("rr-sim".to_string(), entries)]);
+        assert_eq!(
+            r.info().metadata,
+            vec![MetadataRecord {
+                name: "rr-sim".to_string(),
+                entries
+            }]
+        );
         assert_eq!(r.info().message_count, 1);
     }
 }

@@ -1,5 +1,8 @@
 //! The `rr-recording` binary end to end: clear errors on bad input, info, recover and the demo.
 
+// Test helpers outside #[test] functions: a failure to spawn the binary is a test failure.
+#![allow(clippy::expect_used)]
+
 use std::path::Path;
 use std::process::{Command, Output};
 
