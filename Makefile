@@ -46,7 +46,7 @@ demo: setup
 	cargo run --release --locked -p rr-gridmap --bin rr-recording -- demo --out $(DEMO_OUT)
 
 bench: setup
-	cargo bench --locked -p rr-gridmap --benches
+	cargo bench --locked -p rr-gridmap -p rr-sim --benches
 
 clean:
 	cargo clean

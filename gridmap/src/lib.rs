@@ -17,6 +17,7 @@ pub mod image;
 pub mod pose;
 pub mod recording;
 pub mod resample;
+pub mod risk;
 
 pub use convert::LayerEncoding;
 pub use grid::{GridError, GridGeometry, GridMap, Layer, LayerKind, MapFrame};
