@@ -43,7 +43,15 @@ unit: setup
 test: lint unit
 
 demo: setup
-	cargo run --release --locked -p rr-gridmap --bin rr-recording -- demo --out $(DEMO_OUT)
+	cargo build --release --locked -p rr-gridmap -p rr-sim --bins
+	target/release/rr-recording demo --out $(DEMO_OUT)
+	target/release/rr-sim record --world oak-savanna:7 --route trail --duration 10s --preset cpu \
+	  --out $(DEMO_OUT)/sim_oak-savanna-7.mcap
+	target/release/rr-recording info $(DEMO_OUT)/sim_oak-savanna-7.mcap
+	target/release/rr-sim gallery --world oak-savanna:7 --duration 10s --at 6s --preset cpu \
+	  --out $(DEMO_OUT)/gallery
+	target/release/rr-sim map --world oak-savanna:7 --duration 10s --size 300 \
+	  --out $(DEMO_OUT)/gallery/map.png
 
 bench: setup
 	cargo bench --locked -p rr-gridmap -p rr-sim --benches

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Decodes an MCAP recording with the reference Python stack and prints it as JSON.
 
-Usage: read_mcap.py FILE.mcap
+Usage: read_mcap.py [--summary] FILE.mcap
 
 Uses `mcap.reader.make_reader` (CRCs validated) with `mcap_protobuf.decoder.DecoderFactory`, so
 every message is decoded from the protobuf schema stored in the file itself, independently of the
@@ -136,6 +136,29 @@ DECODED = {
 }
 
 
+def summarize(path):
+    """Decodes every message but prints only per-topic counts, a few fields and the metadata."""
+    topics = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        metadata = [{"name": m.name, "entries": dict(m.metadata)} for m in reader.iter_metadata()]
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            t = topics.setdefault(channel.topic, {"schema": schema.name, "count": 0})
+            t["count"] += 1
+            if schema.name == "foxglove.CompressedImage":
+                t["format"] = decoded.format
+                t["frame_id"] = decoded.frame_id
+                t["bytes"] = len(decoded.data)
+            elif schema.name == "foxglove.PointCloud":
+                t["fields"] = [f.name for f in decoded.fields]
+                t["points"] = len(decoded.data) // decoded.point_stride if decoded.point_stride else 0
+            elif schema.name == "foxglove.CameraCalibration":
+                t["K"] = list(decoded.K)
+                t["width"] = decoded.width
+    json.dump({"topics": topics, "metadata": metadata}, sys.stdout, allow_nan=False)
+    sys.stdout.write("\n")
+
+
 def main(path):
     out = {"messages": []}
     with open(path, "rb") as f:
@@ -180,6 +203,9 @@ def main(path):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        sys.exit("usage: read_mcap.py FILE.mcap")
-    main(sys.argv[1])
+    if len(sys.argv) == 3 and sys.argv[1] == "--summary":
+        summarize(sys.argv[2])
+    elif len(sys.argv) == 2:
+        main(sys.argv[1])
+    else:
+        sys.exit("usage: read_mcap.py [--summary] FILE.mcap")
