@@ -24,9 +24,18 @@ fn bad_input_fails_clearly_without_output() {
     let cases: [(&[&str], &str); 5] = [
         (&["--world", "moon:1"], "unknown ecoregion `moon`"),
         (&["--world", "oak-savanna:x"], "bad seed"),
-        (&["--world", "oak-savanna:1", "--preset", "gpu"], "unknown preset `gpu`"),
-        (&["--world", "oak-savanna:1", "--duration", "-5s"], "must be positive"),
-        (&["--world", "oak-savanna:1", "--set", "camera.width=0"], "camera.width"),
+        (
+            &["--world", "oak-savanna:1", "--preset", "gpu"],
+            "unknown preset `gpu`",
+        ),
+        (
+            &["--world", "oak-savanna:1", "--duration", "-5s"],
+            "must be positive",
+        ),
+        (
+            &["--world", "oak-savanna:1", "--set", "camera.width=0"],
+            "camera.width",
+        ),
     ];
     for (args, expected) in cases {
         let mut full = vec!["record", "--out", out_s];
@@ -58,7 +67,13 @@ fn list_names_every_ecoregion_and_preset() {
     let o = rr_sim(&["list"]);
     assert!(o.status.success());
     let text = String::from_utf8_lossy(&o.stdout);
-    for name in ["oak-savanna", "desert-canyon", "pine-forest", "cpu, paper", "camera.width"] {
+    for name in [
+        "oak-savanna",
+        "desert-canyon",
+        "pine-forest",
+        "cpu, paper",
+        "camera.width",
+    ] {
         assert!(text.contains(name), "{name} missing from:\n{text}");
     }
 }

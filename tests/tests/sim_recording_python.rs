@@ -13,7 +13,11 @@ fn python_reader_decodes_every_simulated_message() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("drive.mcap");
     let mut config = SimConfig::preset("cpu").unwrap();
-    for o in ["camera.width=64", "camera.height=48", "lidar.azimuth_step_deg=3"] {
+    for o in [
+        "camera.width=64",
+        "camera.height=48",
+        "lidar.azimuth_step_deg=3",
+    ] {
         config.apply_override(o).unwrap();
     }
     let drive = Drive {
