@@ -123,11 +123,22 @@ impl SimConfig {
             "cpu" => (CameraRigConfig::cpu(), LidarModel::cpu(), 0.4),
             other => return Err(SimError::UnknownPreset(other.to_string())),
         };
+        let render = if name == "cpu" {
+            // Far camera rays dominate the cost (they cross and generate many tiles); at 176 px
+            // over 100° a pixel is 2 m wide at 200 m, and thicker haze hides the cut-off.
+            RenderConfig {
+                max_distance_m: 200.0,
+                haze_distance_m: 120.0,
+                ..RenderConfig::default()
+            }
+        } else {
+            RenderConfig::default()
+        };
         Ok(Self {
             preset: name.to_string(),
             overrides: Vec::new(),
             cameras,
-            render: RenderConfig::default(),
+            render,
             lidar,
             camera_rate_hz: 10.0,
             odometry_rate_hz: 50.0,
@@ -142,13 +153,15 @@ impl SimConfig {
     }
 
     /// Keys accepted by [`Self::apply_override`].
-    pub const OVERRIDE_KEYS: [&'static str; 14] = [
+    pub const OVERRIDE_KEYS: [&'static str; 16] = [
         "camera.width",
         "camera.height",
         "camera.hfov_deg",
         "camera.rate_hz",
         "camera.shadows",
         "camera.jpeg_quality",
+        "camera.max_distance_m",
+        "camera.shadow_distance_m",
         "lidar.azimuth_step_deg",
         "lidar.max_range_m",
         "lidar.range_noise_m",
@@ -204,6 +217,8 @@ impl SimConfig {
                 }
             }
             "camera.jpeg_quality" => self.jpeg_quality = int(1, 100)? as u8,
+            "camera.max_distance_m" => self.render.max_distance_m = num()?,
+            "camera.shadow_distance_m" => self.render.shadow_distance_m = num()?,
             "lidar.azimuth_step_deg" => self.lidar.azimuth_step_deg = num()?,
             "lidar.max_range_m" => self.lidar.max_range_m = num()?,
             "lidar.range_noise_m" => self.lidar.range_noise_m = num()?,
