@@ -12,6 +12,7 @@
 pub mod camera;
 pub mod gallery;
 pub mod lidar;
+mod random;
 pub mod record;
 pub mod scene;
 pub mod vehicle;

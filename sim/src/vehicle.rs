@@ -7,6 +7,8 @@
 //! built in it, paper Section III-A "locally consistent odometry frame").
 
 use gridmap::pose::wrap_angle;
+
+use crate::random::SplitMix;
 use nalgebra::{Isometry3, Point2, Translation3, UnitQuaternion, Vector3};
 
 /// Geometry and limits of the vehicle.
@@ -101,31 +103,6 @@ pub enum VehicleError {
     /// A configuration value is out of range.
     #[error("invalid vehicle configuration: {0}")]
     InvalidConfig(String),
-}
-
-/// A small deterministic generator (SplitMix64) for the odometry random walk.
-#[derive(Debug, Clone)]
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-
-    /// A standard normal sample (Box–Muller).
-    fn normal(&mut self) -> f64 {
-        let u1 = self.uniform().max(1e-300);
-        let u2 = self.uniform();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-    }
 }
 
 /// A route polyline with arc-length parametrisation.
@@ -264,7 +241,7 @@ impl<'g> VehicleSim<'g> {
             config,
             noise,
             ground,
-            rng: SplitMix(noise.seed ^ 0x0D0_E7A7_E5EE_D5EE),
+            rng: SplitMix::new(noise.seed ^ 0x0D0_E7A7_E5EE_D5EE),
             x: p0.x,
             y: p0.y,
             yaw,

@@ -4,13 +4,12 @@
 //! does not depend on which thread computed which pixel or point, and rendering in parallel gives
 //! the same bytes as rendering serially.
 
-/// SplitMix64's finaliser: a cheap bijective mixer with good avalanche.
+pub(crate) use crate::random::unit;
+
+/// One SplitMix64 step: the increment, then the finaliser (so that 0 does not map to 0).
 #[inline]
-pub(crate) fn mix64(mut x: u64) -> u64 {
-    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
+pub(crate) fn mix64(x: u64) -> u64 {
+    crate::random::mix64(x.wrapping_add(crate::random::GOLDEN))
 }
 
 /// FNV-1a of a sensor name, so each sensor gets its own random stream.
@@ -69,12 +68,6 @@ impl Stream {
         // Sum of four U(0,1): mean 2, variance 4/12.
         (s as f64 / 65_536.0 - 2.0) * 3f64.sqrt()
     }
-}
-
-/// Top 53 bits of `h` as a uniform in [0, 1).
-#[inline]
-pub(crate) fn unit(h: u64) -> f64 {
-    (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
 #[cfg(test)]

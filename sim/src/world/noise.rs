@@ -3,13 +3,7 @@
 //! All randomness of a world derives from these functions of (seed, integer coordinates), so the
 //! same world id gives the same world bit for bit, independent of tile order or threads.
 
-/// SplitMix64's finaliser: a strong 64-bit mix.
-#[inline]
-pub(crate) fn mix64(mut z: u64) -> u64 {
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
+pub(crate) use crate::random::{SplitMix as Rng, mix64, unit};
 
 /// Hash of a seed and a list of integer keys.
 #[inline]
@@ -19,39 +13,6 @@ pub(crate) fn hash(seed: u64, keys: &[i64]) -> u64 {
         h = mix64(h ^ (k as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
     }
     h
-}
-
-/// A uniform value in [0, 1) from a hash.
-#[inline]
-pub(crate) fn unit(h: u64) -> f64 {
-    (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-}
-
-/// SplitMix64 stream for per-tile object placement.
-#[derive(Debug, Clone)]
-pub(crate) struct Rng(u64);
-
-impl Rng {
-    /// A stream seeded from a hash.
-    pub(crate) fn new(seed: u64) -> Self {
-        Self(seed)
-    }
-
-    /// Next 64 random bits.
-    pub(crate) fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        mix64(self.0)
-    }
-
-    /// Uniform in [0, 1).
-    pub(crate) fn f64(&mut self) -> f64 {
-        unit(self.next_u64())
-    }
-
-    /// Uniform in [lo, hi).
-    pub(crate) fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.f64()
-    }
 }
 
 /// Sixteen unit gradient directions.
