@@ -8,7 +8,7 @@ use nalgebra::Point3;
 
 use crate::camera::{CameraRenderer, RenderConfig};
 use crate::lidar::{LidarRig, SweepTime};
-use crate::record::{Drive, EPOCH_NS, SimError};
+use crate::record::{Drive, EPOCH_NS, SimError, scene_with_follower};
 use crate::scene::SemanticClass;
 use crate::world::WorldError;
 
@@ -74,7 +74,8 @@ pub fn write_gallery(drive: &Drive, at_s: f64, out_dir: &Path) -> Result<Vec<Pat
         ..c.render
     };
     let mut renderer = CameraRenderer::new(c.cameras.build(), render);
-    let frames = renderer.render(&world, &sample.truth, 0, stamp);
+    let scene = scene_with_follower(&world, &trajectory, c.follower_lag_s, at_s);
+    let frames = renderer.render(&scene, &sample.truth, 0, stamp);
     let mut written = Vec::new();
     let (w, h) = (c.cameras.width, c.cameras.height);
     let mut mosaic = vec![0u8; (w as usize * 4) * h as usize * 3];
@@ -105,7 +106,7 @@ pub fn write_gallery(drive: &Drive, at_s: f64, out_dir: &Path) -> Result<Vec<Pat
     let lidars = LidarRig::with_model(c.lidar.clone(), drive.world.seed ^ 0x11DA_8000);
     let pose_at = |t: f64| trajectory.truth_at(t);
     let scans = lidars.scan(
-        &world,
+        &scene,
         &pose_at,
         SweepTime {
             start_s: at_s,

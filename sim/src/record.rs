@@ -15,6 +15,7 @@
 //! | `/odom` | `roadrunner.v1.Odometry` | odometry rate |
 //! | `/truth/pose` | `foxglove.PoseInFrame` base in `world` | odometry rate |
 //! | `/truth/odom_in_world` | `foxglove.FrameTransform` world → odom | odometry rate |
+//! | `/truth/follower_pose` | `foxglove.PoseInFrame` the following vehicle, when enabled | odometry rate |
 //! | `/truth/map` | `roadrunner.v1.MapSet` elevation, class, risk (yaw-fixed, `world` frame) | truth rate |
 //!
 //! A metadata record `rr-sim` holds the world, seed, preset, overrides and simulator version.
@@ -34,6 +35,7 @@ use rr_proto::timestamp_from_nanos;
 
 use crate::camera::{CameraRenderer, CameraRigConfig, RenderConfig};
 use crate::lidar::{LidarModel, LidarRig, SweepTime};
+use crate::scene::{Material, OrientedBox, SemanticClass, WithActors};
 use crate::vehicle::{OdometryNoise, Trajectory, VehicleConfig, VehicleSim};
 use crate::world::{RouteKind, World, WorldError, WorldId};
 
@@ -78,6 +80,43 @@ pub enum SimError {
     WriterStopped,
 }
 
+/// Half size of the following vehicle's body box (a side-by-side like the ego vehicle).
+const FOLLOWER_HALF_EXTENTS: nalgebra::Vector3<f64> = nalgebra::Vector3::new(1.5, 0.8, 0.95);
+
+/// What the following vehicle looks like to cameras and LiDARs.
+const FOLLOWER_MATERIAL: Material = Material {
+    class: SemanticClass::Vehicle,
+    albedo: [0.12, 0.16, 0.32],
+    reflectivity: 0.6,
+    texture: 0.0,
+};
+
+/// The following vehicle's base pose at `t`: it drives the ego vehicle's own path `lag_s` seconds
+/// later and joins once the ego vehicle has cleared the start; `None` before that or when off.
+pub fn follower_pose(trajectory: &Trajectory, lag_s: f64, t: f64) -> Option<Isometry3<f64>> {
+    (lag_s > 0.0 && t >= lag_s).then(|| trajectory.truth_at(t - lag_s))
+}
+
+/// The world with the following vehicle (if any) at time `t`.
+pub fn scene_with_follower<'a>(
+    world: &'a World,
+    trajectory: &Trajectory,
+    lag_s: f64,
+    t: f64,
+) -> WithActors<'a, World> {
+    WithActors {
+        scene: world,
+        actors: follower_pose(trajectory, lag_s, t)
+            .map(|pose| OrientedBox {
+                pose: pose * nalgebra::Translation3::new(0.0, 0.0, FOLLOWER_HALF_EXTENTS.z),
+                half_extents: FOLLOWER_HALF_EXTENTS,
+            })
+            .into_iter()
+            .collect(),
+        material: FOLLOWER_MATERIAL,
+    }
+}
+
 /// Preset names.
 pub const PRESETS: [&str; 2] = ["cpu", "paper"];
 
@@ -112,6 +151,9 @@ pub struct SimConfig {
     pub odometry: OdometryNoise,
     /// zstd chunk size of the recording, bytes.
     pub chunk_size: u64,
+    /// A second vehicle follows the ego vehicle along its path this many seconds behind (the
+    /// paper's failure case for hindsight labels); 0 disables it.
+    pub follower_lag_s: f64,
 }
 
 impl SimConfig {
@@ -149,11 +191,12 @@ impl SimConfig {
             vehicle: VehicleConfig::default(),
             odometry: OdometryNoise::default(),
             chunk_size: 4 * 1024 * 1024,
+            follower_lag_s: 0.0,
         })
     }
 
     /// Keys accepted by [`Self::apply_override`].
-    pub const OVERRIDE_KEYS: [&'static str; 16] = [
+    pub const OVERRIDE_KEYS: [&'static str; 17] = [
         "camera.width",
         "camera.height",
         "camera.hfov_deg",
@@ -170,6 +213,7 @@ impl SimConfig {
         "truth.resolution_m",
         "vehicle.max_speed",
         "vehicle.min_speed",
+        "follower.lag_s",
     ];
 
     /// Applies one `key=value` override (see [`Self::OVERRIDE_KEYS`]).
@@ -233,6 +277,13 @@ impl SimConfig {
             "truth.resolution_m" => self.truth_resolution_m = num()?,
             "vehicle.max_speed" => self.vehicle.max_speed = num()?,
             "vehicle.min_speed" => self.vehicle.min_speed = num()?,
+            "follower.lag_s" => {
+                self.follower_lag_s = value
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|v| v.is_finite() && *v >= 0.0)
+                    .ok_or_else(|| bad(format!("`{value}` is not a lag in seconds >= 0")))?
+            }
             _ => {
                 return Err(bad(format!(
                     "unknown key `{key}`; known keys: {}",
@@ -545,7 +596,8 @@ impl Drive {
         // nearest their own rates, so messages come out in log-time order.
         let duration = trajectory.duration();
         let dt = 1.0 / c.odometry_rate_hz;
-        let ticks = (duration / dt).floor() as u64;
+        // The epsilon keeps a duration that sums to 2.9999999 s from losing its last tick.
+        let ticks = (duration / dt + 1e-6).floor() as u64;
         let camera_every = (c.odometry_rate_hz / c.camera_rate_hz).round().max(1.0) as u64;
         let lidar_period = c.lidar.period_s();
         let truth_every = if c.truth_rate_hz > 0.0 {
@@ -554,6 +606,8 @@ impl Drive {
             None
         };
         let pose_at = |t: f64| trajectory.truth_at(t);
+        let follower_at = |t: f64| follower_pose(trajectory, c.follower_lag_s, t);
+        let scene_at = |t: f64| scene_with_follower(world, trajectory, c.follower_lag_s, t);
         let (mut camera_frames, mut lidar_sweeps) = (0u64, 0u64);
         let mut next_sweep = 0.0f64;
         for k in 0..=ticks {
@@ -603,9 +657,20 @@ impl Drive {
                 stamp,
                 &transform(stamp, "world", "odom", &odom_in_world),
             )?;
+            if let Some(pose) = follower_at(t) {
+                writer.write(
+                    "/truth/follower_pose",
+                    stamp,
+                    &PoseInFrame {
+                        timestamp: Some(timestamp_from_nanos(stamp)),
+                        frame_id: "world".into(),
+                        pose: Some(pose_msg(&pose)),
+                    },
+                )?;
+            }
 
             if k % camera_every == 0 {
-                let frames = renderer.render(world, &sample.truth, camera_frames, stamp);
+                let frames = renderer.render(&scene_at(t), &sample.truth, camera_frames, stamp);
                 for (cam, frame) in renderer.rig.cameras.iter().zip(&frames) {
                     let base = format!("/camera/{}", cam.name);
                     writer.write(
@@ -630,7 +695,7 @@ impl Drive {
                     stamp_ns: ns(next_sweep),
                     index: lidar_sweeps,
                 };
-                for scan in lidars.scan(world, &pose_at, sweep) {
+                for scan in lidars.scan(&scene_at(next_sweep), &pose_at, sweep) {
                     writer.write(
                         &format!("/lidar/{}/points", scan.lidar),
                         stamp,
@@ -752,6 +817,55 @@ mod tests {
         assert_eq!(meta.entries["world"], "oak-savanna:5");
         assert_eq!(meta.entries["preset"], "cpu");
         assert!(meta.entries["overrides"].contains("camera.width=64"));
+    }
+
+    #[test]
+    fn a_following_vehicle_shows_up_in_the_rear_camera() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("follow.mcap");
+        let mut drive = short_drive(6);
+        drive.duration_s = 3.0;
+        drive.config.apply_override("follower.lag_s=1.5").unwrap();
+        drive
+            .config
+            .apply_override("lidar.azimuth_step_deg=1")
+            .unwrap();
+        drive.record(&path, |_| {}).unwrap();
+        let reader = RecordingReader::open(&path).unwrap();
+        // Follower poses only once it has joined (t >= 1.5 s): 76 of 151 odometry ticks.
+        assert_eq!(reader.info().topic_counts()["/truth/follower_pose"], 76);
+        // The rear camera sees it: Vehicle labels in the last rear semantic image.
+        let last_rear = reader
+            .read(&gridmap::recording::ReadFilter::new().topic("/camera/camera_rear/semantic"))
+            .last()
+            .unwrap()
+            .unwrap()
+            .decode::<rr_proto::foxglove::CompressedImage>()
+            .unwrap();
+        let decoder = png::Decoder::new(std::io::Cursor::new(last_rear.data));
+        let mut png_reader = decoder.read_info().unwrap();
+        let mut buf = vec![0; png_reader.output_buffer_size().unwrap()];
+        png_reader.next_frame(&mut buf).unwrap();
+        let vehicle_px = buf
+            .iter()
+            .filter(|&&l| l == SemanticClass::Vehicle as u8)
+            .count();
+        assert!(
+            vehicle_px > 20,
+            "only {vehicle_px} vehicle pixels in the rear view"
+        );
+        // Without the follower, none.
+        let plain = dir.path().join("plain.mcap");
+        let mut alone = short_drive(6);
+        alone.duration_s = 3.0;
+        alone.record(&plain, |_| {}).unwrap();
+        let reader = RecordingReader::open(&plain).unwrap();
+        assert!(
+            !reader
+                .info()
+                .topic_counts()
+                .contains_key("/truth/follower_pose")
+        );
     }
 
     #[test]

@@ -311,6 +311,85 @@ impl Capsule {
     }
 }
 
+/// A box with its own pose (other vehicles): half extents along the box frame's axes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OrientedBox {
+    /// Pose of the box centre in the world frame.
+    pub pose: nalgebra::Isometry3<f64>,
+    /// Half lengths along the box's x, y and z axes, metres.
+    pub half_extents: Vector3<f64>,
+}
+
+impl OrientedBox {
+    /// Ray parameter and facing normal (world frame) of the first intersection.
+    pub fn intersect(&self, ray: &Ray, t_min: f64, t_max: f64) -> Option<(f64, Vector3<f64>)> {
+        let inv = self.pose.inverse();
+        let o = inv * ray.origin;
+        let d = inv.rotation * ray.dir.into_inner();
+        let (mut t0, mut t1, mut axis) = (t_min, t_max, None);
+        for i in 0..3 {
+            let h = self.half_extents[i];
+            if d[i].abs() < 1e-15 {
+                if o[i].abs() > h {
+                    return None;
+                }
+                continue;
+            }
+            let (a, b) = ((-h - o[i]) / d[i], (h - o[i]) / d[i]);
+            let (near, far) = if a < b { (a, b) } else { (b, a) };
+            if near > t0 {
+                t0 = near;
+                axis = Some(i);
+            }
+            t1 = t1.min(far);
+            if t0 > t1 {
+                return None;
+            }
+        }
+        // A ray starting inside the box (no entry face after t_min) does not hit its outside.
+        let i = axis?;
+        let mut n = Vector3::zeros();
+        n[i] = -d[i].signum();
+        Some((t0, self.pose.rotation * n))
+    }
+}
+
+/// A scene plus other vehicles (dynamic boxes) drawn with one material.
+pub struct WithActors<'a, S: Scene + ?Sized> {
+    /// The static scene.
+    pub scene: &'a S,
+    /// The actors' boxes at this instant.
+    pub actors: Vec<OrientedBox>,
+    /// Their material.
+    pub material: Material,
+}
+
+impl<S: Scene + ?Sized> Scene for WithActors<'_, S> {
+    fn cast(&self, ray: &Ray, t_min: f64, t_max: f64) -> Option<Hit> {
+        let mut best = self.scene.cast(ray, t_min, t_max);
+        for actor in &self.actors {
+            let limit = best.map_or(t_max, |h| h.t);
+            if let Some((t, normal)) = actor.intersect(ray, t_min, limit) {
+                best = Some(Hit {
+                    t,
+                    point: ray.at(t),
+                    normal,
+                    material: self.material,
+                });
+            }
+        }
+        best
+    }
+
+    fn sun_direction(&self) -> Vector3<f64> {
+        self.scene.sun_direction()
+    }
+
+    fn sky_radiance(&self, dir: &Vector3<f64>) -> [f32; 3] {
+        self.scene.sky_radiance(dir)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -391,6 +470,25 @@ mod tests {
         assert!(t > 3.7 && t < 4.0);
         let miss = Ray::new(Point3::new(0.0, 3.5, 0.3), Vector3::x());
         assert!(log.intersect(&miss, 0.0, 100.0).is_none());
+    }
+
+    #[test]
+    fn ray_against_oriented_box() {
+        let b = OrientedBox {
+            pose: nalgebra::Isometry3::new(
+                Vector3::new(10.0, 0.0, 1.0),
+                Vector3::z() * std::f64::consts::FRAC_PI_2,
+            ),
+            // 4 m long along its own x, which the 90° yaw turns onto the world's y.
+            half_extents: Vector3::new(2.0, 0.8, 1.0),
+        };
+        let ray = Ray::new(Point3::new(0.0, 0.0, 1.0), Vector3::x());
+        let (t, n) = b.intersect(&ray, 0.0, 100.0).unwrap();
+        assert!(close(t, 9.2) && (n.x + 1.0).abs() < 1e-9, "{t} {n:?}");
+        let along = Ray::new(Point3::new(10.0, -10.0, 1.0), Vector3::y());
+        assert!(close(b.intersect(&along, 0.0, 100.0).unwrap().0, 8.0));
+        let above = Ray::new(Point3::new(0.0, 0.0, 2.5), Vector3::x());
+        assert!(b.intersect(&above, 0.0, 100.0).is_none());
     }
 
     #[test]
