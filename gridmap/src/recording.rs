@@ -1288,34 +1288,24 @@ impl RecordingReader {
         schemas.sort_by(|a, b| (&a.name, a.id).cmp(&(&b.name, b.id)));
 
         let stats = summary.stats;
-        let mut channels = HashMap::new();
-        let mut channel_infos = Vec::new();
-        for (&id, c) in &summary.channels {
+        let (channels, channel_infos) = index_channels(summary.channels.iter().map(|(&id, c)| {
             let schema_name = c
                 .schema
                 .as_ref()
                 .map(|s| s.name.clone())
                 .unwrap_or_default();
-            channels.insert(
+            let count = stats
+                .as_ref()
+                .and_then(|s| s.channel_message_counts.get(&id).copied())
+                .unwrap_or(0);
+            (
                 id,
-                ChannelMeta {
-                    topic: Arc::from(c.topic.as_str()),
-                    schema_name: Arc::from(schema_name.as_str()),
-                    message_encoding: Arc::from(c.message_encoding.as_str()),
-                },
-            );
-            channel_infos.push(ChannelInfo {
-                id,
-                topic: c.topic.clone(),
+                c.topic.as_str(),
                 schema_name,
-                message_encoding: c.message_encoding.clone(),
-                message_count: stats
-                    .as_ref()
-                    .and_then(|s| s.channel_message_counts.get(&id).copied())
-                    .unwrap_or(0),
-            });
-        }
-        channel_infos.sort_by(|a, b| (&a.topic, a.id).cmp(&(&b.topic, b.id)));
+                c.message_encoding.as_str(),
+                count,
+            )
+        }));
 
         let (message_count, time_range) = match &stats {
             Some(s) => (
@@ -1376,31 +1366,21 @@ impl RecordingReader {
     }
 
     fn from_scan(path: PathBuf, file: File, file_len: u64, scan: Scan) -> Self {
-        let mut channels = HashMap::new();
-        let mut channel_infos = Vec::new();
-        for (&id, c) in &scan.channels {
+        let (channels, channel_infos) = index_channels(scan.channels.iter().map(|(&id, c)| {
             let schema_name = scan
                 .schemas
                 .get(&c.schema_id)
                 .map(|s| s.name.clone())
                 .unwrap_or_default();
-            channels.insert(
+            let count = scan.channel_counts.get(&id).copied().unwrap_or(0);
+            (
                 id,
-                ChannelMeta {
-                    topic: Arc::from(c.topic.as_str()),
-                    schema_name: Arc::from(schema_name.as_str()),
-                    message_encoding: Arc::from(c.message_encoding.as_str()),
-                },
-            );
-            channel_infos.push(ChannelInfo {
-                id,
-                topic: c.topic.clone(),
+                c.topic.as_str(),
                 schema_name,
-                message_encoding: c.message_encoding.clone(),
-                message_count: scan.channel_counts.get(&id).copied().unwrap_or(0),
-            });
-        }
-        channel_infos.sort_by(|a, b| (&a.topic, a.id).cmp(&(&b.topic, b.id)));
+                c.message_encoding.as_str(),
+                count,
+            )
+        }));
         let mut schemas: Vec<SchemaInfo> = scan.schemas.into_values().collect();
         schemas.sort_by(|a, b| (&a.name, a.id).cmp(&(&b.name, b.id)));
         let info = RecordingInfo {
@@ -1576,6 +1556,34 @@ fn open_file(path: &Path) -> Result<(File, u64), RecordingError> {
 }
 
 #[cfg(unix)]
+/// Builds the reader's channel lookup and the sorted public channel list from
+/// `(id, topic, schema name, message encoding, message count)` rows.
+fn index_channels<'c>(
+    rows: impl Iterator<Item = (u16, &'c str, String, &'c str, u64)>,
+) -> (HashMap<u16, ChannelMeta>, Vec<ChannelInfo>) {
+    let mut channels = HashMap::new();
+    let mut infos = Vec::new();
+    for (id, topic, schema_name, encoding, message_count) in rows {
+        channels.insert(
+            id,
+            ChannelMeta {
+                topic: Arc::from(topic),
+                schema_name: Arc::from(schema_name.as_str()),
+                message_encoding: Arc::from(encoding),
+            },
+        );
+        infos.push(ChannelInfo {
+            id,
+            topic: topic.to_string(),
+            schema_name,
+            message_encoding: encoding.to_string(),
+            message_count,
+        });
+    }
+    infos.sort_by(|a, b| (&a.topic, a.id).cmp(&(&b.topic, b.id)));
+    (channels, infos)
+}
+
 /// Reads the metadata records the summary indexes, checking every offset against the file.
 fn read_metadata(
     file: &File,
