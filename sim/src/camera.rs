@@ -561,6 +561,32 @@ fn srgb_encode(linear: f32) -> u8 {
     (s * 255.0 + 0.5) as u8
 }
 
+/// [`srgb_encode`] by table: the smallest linear value of each 8-bit code, searched in 8
+/// comparisons instead of a `powf` per channel (the encoding is monotonic, so the code of `l`
+/// is the number of thresholds at or below it).
+fn srgb_encode_fast(linear: f32) -> u8 {
+    static THRESHOLDS: std::sync::OnceLock<[f32; 255]> = std::sync::OnceLock::new();
+    let t = THRESHOLDS.get_or_init(|| {
+        let mut t = [0.0f32; 255];
+        for (i, slot) in t.iter_mut().enumerate() {
+            let code = i as u8 + 1;
+            // Non-negative f32 bit patterns are ordered like their values: bisect on them.
+            let (mut lo, mut hi) = (0u32, 1.0f32.to_bits());
+            while lo < hi {
+                let mid = lo + (hi - lo) / 2;
+                if srgb_encode(f32::from_bits(mid)) >= code {
+                    hi = mid;
+                } else {
+                    lo = mid + 1;
+                }
+            }
+            *slot = f32::from_bits(lo);
+        }
+        t
+    });
+    t.partition_point(|&x| x <= linear) as u8
+}
+
 /// Per-frame lighting constants, computed once so the per-pixel work is only the rays.
 struct Lighting {
     sun: Vector3<f64>,
@@ -715,7 +741,7 @@ pub fn render_camera<S: Scene + ?Sized>(
                     // Read noise plus a shot-noise term that grows with the signal.
                     let sigma = config.noise_sigma * (1.0 + 2.0 * v.max(0.0)).sqrt();
                     let noise = stream.approx_normal(i, P_PIXEL_NOISE + c as u64) as f32;
-                    out[x * 3 + c] = srgb_encode(v + sigma * noise);
+                    out[x * 3 + c] = srgb_encode_fast(v + sigma * noise);
                 }
             }
         });
@@ -823,6 +849,32 @@ impl CameraRenderer {
 mod tests {
     use super::test_scene::{TestScene, material};
     use super::*;
+
+    #[test]
+    fn srgb_table_matches_the_formula() {
+        for k in 0..=2_000_000u32 {
+            let l = k as f32 / 1_000_000.0 - 0.5;
+            assert_eq!(srgb_encode_fast(l), srgb_encode(l), "linear {l}");
+        }
+        // Either side of every code boundary.
+        for code in 1..=255u8 {
+            let (mut lo, mut hi) = (0.0f32, 1.0f32);
+            for _ in 0..60 {
+                let mid = 0.5 * (lo + hi);
+                if srgb_encode(mid) >= code {
+                    hi = mid
+                } else {
+                    lo = mid
+                }
+            }
+            for l in [lo, hi, f32::from_bits(hi.to_bits() + 1)] {
+                assert_eq!(srgb_encode_fast(l), srgb_encode(l), "linear {l}");
+            }
+        }
+        assert_eq!(srgb_encode_fast(f32::NAN), srgb_encode(f32::NAN));
+        assert_eq!(srgb_encode_fast(7.0), 255);
+        assert_eq!(srgb_encode_fast(0.5), 188);
+    }
 
     fn red_sphere_scene() -> (TestScene, Point3<f64>) {
         let centre = Point3::new(12.0, 2.0, 1.0);

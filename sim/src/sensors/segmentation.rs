@@ -106,40 +106,136 @@ fn frac(g: u64, shift: u32) -> f32 {
     ((g >> shift) & 0xFFFF) as f32 / 65_536.0
 }
 
-/// Random discs on a lattice of `cell` pixels: each cell holds one with probability `p`, centred
-/// uniformly in the cell, with radius `radius(g)` (at most one cell). Returns the disc's random
-/// bits `g` when (x, y) lies inside a disc of its own or a neighbouring cell.
-fn disc_at(
-    stream: &Stream,
-    x: f32,
-    y: f32,
-    cell: f32,
-    purpose: u64,
-    p: f64,
-    radius: impl Fn(u64) -> f32,
-) -> Option<u64> {
-    let (cx, cy) = ((x / cell).floor() as i64, (y / cell).floor() as i64);
-    for ny in cy - 1..=cy + 1 {
-        for nx in cx - 1..=cx + 1 {
-            let h = stream.bits(cell_index(nx, ny), purpose);
-            if unit(h) >= p {
-                continue;
-            }
-            let g = mix64(h);
-            let bx = (nx as f32 + frac(g, 0)) * cell;
-            let by = (ny as f32 + frac(g, 16)) * cell;
-            let r = radius(g).min(cell);
-            if (x - bx).powi(2) + (y - by).powi(2) <= r * r {
-                return Some(g);
-            }
-        }
-    }
-    None
-}
-
 fn cell_index(cx: i64, cy: i64) -> u64 {
     // Offsets keep small negative cell coordinates distinct.
     (((cy + 1024) as u64) << 32) ^ ((cx + 1024) as u64)
+}
+
+/// The candidate disc of one lattice cell: present when `u < p`, centred at `(bx, by)` with
+/// radius `r` (at most one cell), carrying its random bits `g`.
+#[derive(Debug, Clone, Copy)]
+struct Disc {
+    u: f64,
+    bx: f32,
+    by: f32,
+    r: f32,
+    g: u64,
+}
+
+/// Random discs on a lattice of `cell` pixels over a band of lattice rows, drawn once per image
+/// row instead of once per pixel (each pixel tests the nine cells around it, and neighbouring
+/// pixels share them).
+struct DiscBand {
+    cell: f32,
+    nx0: i64,
+    ny0: i64,
+    cols: usize,
+    discs: Vec<Disc>,
+}
+
+impl DiscBand {
+    /// Discs of every cell a pixel with `x` in `0..width` and `y` in `y_lo..=y_hi` can reach.
+    fn new(
+        stream: &Stream,
+        cell: f32,
+        purpose: u64,
+        width: usize,
+        (y_lo, y_hi): (f32, f32),
+        radius: impl Fn(u64) -> f32,
+    ) -> Self {
+        let cx_hi = ((width.saturating_sub(1)) as f32 / cell).floor() as i64;
+        let (cy_lo, cy_hi) = ((y_lo / cell).floor() as i64, (y_hi / cell).floor() as i64);
+        let (nx0, ny0) = (-1, cy_lo - 1);
+        let cols = (cx_hi + 3) as usize;
+        let rows = (cy_hi - cy_lo + 3) as usize;
+        let mut discs = Vec::with_capacity(cols * rows);
+        for ny in ny0..ny0 + rows as i64 {
+            for nx in nx0..nx0 + cols as i64 {
+                let h = stream.bits(cell_index(nx, ny), purpose);
+                let g = mix64(h);
+                discs.push(Disc {
+                    u: unit(h),
+                    bx: (nx as f32 + frac(g, 0)) * cell,
+                    by: (ny as f32 + frac(g, 16)) * cell,
+                    r: radius(g).min(cell),
+                    g,
+                });
+            }
+        }
+        Self {
+            cell,
+            nx0,
+            ny0,
+            cols,
+            discs,
+        }
+    }
+
+    /// Each cell holds its disc with probability `p`; returns the bits of the first disc (in
+    /// row-major cell order) containing `(x, y)`.
+    fn at(&self, x: f32, y: f32, p: f64) -> Option<u64> {
+        let (cx, cy) = (
+            (x / self.cell).floor() as i64,
+            (y / self.cell).floor() as i64,
+        );
+        for ny in cy - 1..=cy + 1 {
+            let row = (ny - self.ny0) as usize * self.cols;
+            for nx in cx - 1..=cx + 1 {
+                let d = self.discs.get(row + (nx - self.nx0) as usize)?;
+                if d.u >= p {
+                    continue;
+                }
+                if (x - d.bx).powi(2) + (y - d.by).powi(2) <= d.r * d.r {
+                    return Some(d.g);
+                }
+            }
+        }
+        None
+    }
+}
+
+/// Smooth value noise in [-1, 1] on a lattice of `cell` pixels along one image row: the lattice
+/// values of the two lattice rows around the image row, drawn once.
+struct DisplacementRow {
+    cell: f32,
+    ty: f32,
+    top: Vec<f32>,
+    bottom: Vec<f32>,
+}
+
+impl DisplacementRow {
+    fn new(stream: &Stream, y: f32, cell: f32, purpose: u64, width: usize) -> Self {
+        let fy = y / cell;
+        let y0 = fy.floor();
+        let iy = y0 as i64;
+        let n = ((width.saturating_sub(1)) as f32 / cell).floor() as i64 + 2;
+        let corner =
+            |ix: i64, iy: i64| (stream.uniform(cell_index(ix, iy), purpose) * 2.0 - 1.0) as f32;
+        Self {
+            cell,
+            ty: fy - y0,
+            top: (0..n).map(|ix| corner(ix, iy)).collect(),
+            bottom: (0..n).map(|ix| corner(ix, iy + 1)).collect(),
+        }
+    }
+
+    fn at(&self, x: f32) -> f32 {
+        let fx = x / self.cell;
+        let x0 = fx.floor();
+        let tx = fx - x0;
+        let ix = x0 as usize;
+        let (Some(&t0), Some(&t1), Some(&b0), Some(&b1)) = (
+            self.top.get(ix),
+            self.top.get(ix + 1),
+            self.bottom.get(ix),
+            self.bottom.get(ix + 1),
+        ) else {
+            return 0.0;
+        };
+        let top = t0 * (1.0 - tx) + t1 * tx;
+        let bottom = b0 * (1.0 - tx) + b1 * tx;
+        top * (1.0 - self.ty) + bottom * self.ty
+    }
 }
 
 impl SegmentationNoise {
@@ -153,56 +249,6 @@ impl SegmentationNoise {
         }
     }
 
-    /// Smooth value noise in [-1, 1] on a lattice of `cell` pixels.
-    fn displacement(stream: &Stream, x: f32, y: f32, cell: f32, purpose: u64) -> f32 {
-        let (fx, fy) = (x / cell, y / cell);
-        let (x0, y0) = (fx.floor(), fy.floor());
-        let (tx, ty) = (fx - x0, fy - y0);
-        let (ix, iy) = (x0 as i64, y0 as i64);
-        let corner = |dx: i64, dy: i64| {
-            (stream.uniform(cell_index(ix + dx, iy + dy), purpose) * 2.0 - 1.0) as f32
-        };
-        let top = corner(0, 0) * (1.0 - tx) + corner(1, 0) * tx;
-        let bottom = corner(0, 1) * (1.0 - tx) + corner(1, 1) * tx;
-        top * (1.0 - ty) + bottom * ty
-    }
-
-    /// The noisy label of pixel (x, y) given the true labels and per-pixel depth (metres).
-    fn label_at(&self, stream: &Stream, truth: &TruthImage<'_>, x: usize, y: usize) -> u8 {
-        let (width, height) = (truth.width, truth.height);
-        let (mut sx, mut sy) = (x, y);
-        if self.boundary_px > 0.0 {
-            let cell = self.boundary_cell_px.max(1.0);
-            let dx = Self::displacement(stream, x as f32, y as f32, cell, P_DISPLACE_X);
-            let dy = Self::displacement(stream, x as f32, y as f32, cell, P_DISPLACE_Y);
-            let clamp = |v: f32, n: usize| (v.round() as i64).clamp(0, n as i64 - 1) as usize;
-            sx = clamp(x as f32 + dx * self.boundary_px, width);
-            sy = clamp(y as f32 + dy * self.boundary_px, height);
-        }
-        let i = sy * width + sx;
-        let mut label = truth.labels[i];
-        if self.confusion_rate > 0.0
-            && let Some((other, floor)) = partner(label)
-        {
-            let cell = self.confusion_cell_px.max(2) as f32;
-            let ramp = (truth.depth[i] / self.confusion_range_m.max(1e-3)).clamp(floor, 1.0);
-            let p = f64::from(self.confusion_rate * ramp);
-            let radius = |g: u64| cell * (0.35 + 0.35 * frac(g, 32));
-            if disc_at(stream, sx as f32, sy as f32, cell, P_CONFUSE, p, radius).is_some() {
-                label = other;
-            }
-        }
-        if self.blob_rate > 0.0 {
-            let r_max = self.blob_radius_px.clamp(1.0, BLOB_CELL_PX);
-            let radius = |g: u64| 1.0 + frac(g, 32) * (r_max - 1.0);
-            let p = f64::from(self.blob_rate);
-            if let Some(g) = disc_at(stream, x as f32, y as f32, BLOB_CELL_PX, P_BLOB, p, radius) {
-                label = BLOB_CLASSES[(g >> 48) as usize % BLOB_CLASSES.len()] as u8;
-            }
-        }
-        label
-    }
-
     /// Fills one row of the noisy label image.
     pub(crate) fn apply_row(
         &self,
@@ -211,8 +257,60 @@ impl SegmentationNoise {
         y: usize,
         out: &mut [u8],
     ) {
+        let (width, height) = (truth.width, truth.height);
+        let yf = y as f32;
+        let displace = (self.boundary_px > 0.0).then(|| {
+            let cell = self.boundary_cell_px.max(1.0);
+            (
+                DisplacementRow::new(stream, yf, cell, P_DISPLACE_X, width),
+                DisplacementRow::new(stream, yf, cell, P_DISPLACE_Y, width),
+            )
+        });
+        // Displaced rows stay within boundary_px of y, after clamping to the image.
+        let reach = if displace.is_some() {
+            self.boundary_px.ceil() + 1.0
+        } else {
+            0.0
+        };
+        let sy_range = (
+            (yf - reach).max(0.0),
+            (yf + reach).min(height.saturating_sub(1) as f32),
+        );
+        let confusion_cell = self.confusion_cell_px.max(2) as f32;
+        let confuse = (self.confusion_rate > 0.0).then(|| {
+            let radius = |g: u64| confusion_cell * (0.35 + 0.35 * frac(g, 32));
+            DiscBand::new(stream, confusion_cell, P_CONFUSE, width, sy_range, radius)
+        });
+        let blobs = (self.blob_rate > 0.0).then(|| {
+            let r_max = self.blob_radius_px.clamp(1.0, BLOB_CELL_PX);
+            let radius = |g: u64| 1.0 + frac(g, 32) * (r_max - 1.0);
+            DiscBand::new(stream, BLOB_CELL_PX, P_BLOB, width, (yf, yf), radius)
+        });
         for (x, o) in out.iter_mut().enumerate() {
-            *o = self.label_at(stream, truth, x, y);
+            let (mut sx, mut sy) = (x, y);
+            if let Some((dx_row, dy_row)) = &displace {
+                let (dx, dy) = (dx_row.at(x as f32), dy_row.at(x as f32));
+                let clamp = |v: f32, n: usize| (v.round() as i64).clamp(0, n as i64 - 1) as usize;
+                sx = clamp(x as f32 + dx * self.boundary_px, width);
+                sy = clamp(yf + dy * self.boundary_px, height);
+            }
+            let i = sy * width + sx;
+            let mut label = truth.labels[i];
+            if let Some(band) = &confuse
+                && let Some((other, floor)) = partner(label)
+            {
+                let ramp = (truth.depth[i] / self.confusion_range_m.max(1e-3)).clamp(floor, 1.0);
+                let p = f64::from(self.confusion_rate * ramp);
+                if band.at(sx as f32, sy as f32, p).is_some() {
+                    label = other;
+                }
+            }
+            if let Some(band) = &blobs
+                && let Some(g) = band.at(x as f32, yf, f64::from(self.blob_rate))
+            {
+                label = BLOB_CLASSES[(g >> 48) as usize % BLOB_CLASSES.len()] as u8;
+            }
+            *o = label;
         }
     }
 }

@@ -192,9 +192,90 @@ struct TileCache {
 /// Default number of cached tiles: a 200 m ray range needs about 50 tiles around the vehicle.
 pub const DEFAULT_CACHE_TILES: usize = 160;
 
+/// Source of [`World::uid`].
+static NEXT_WORLD_UID: AtomicU64 = AtomicU64::new(1);
+
+/// Tiles each thread keeps at hand, in front of the shared cache.
+const LOCAL_TILES: usize = 8;
+
+/// A thread's most recently used tiles. Casting threads cross a few tiles per ray; going to the
+/// shared cache for each crossing (a read lock, a hash lookup and an `Arc` clone, all on cache
+/// lines the other cores write too) cost a fifth of the simulator's time.
+pub(crate) struct LocalTiles {
+    entries: Vec<LocalTile>,
+    clock: u64,
+}
+
+/// One entry of [`LocalTiles`].
+struct LocalTile {
+    world: u64,
+    key: (i32, i32),
+    tile: Arc<Tile>,
+    /// Shared-cache epoch when this tile was last touched there.
+    epoch: u64,
+    /// Local clock at the last use.
+    used: u64,
+}
+
+thread_local! {
+    static LOCAL: std::cell::RefCell<LocalTiles> = const {
+        std::cell::RefCell::new(LocalTiles { entries: Vec::new(), clock: 0 })
+    };
+}
+
+impl LocalTiles {
+    /// The tile `key` of `world`, from this thread's entries or else the shared cache.
+    pub(crate) fn get(&mut self, world: &World, key: (i32, i32)) -> &Tile {
+        self.clock += 1;
+        let clock = self.clock;
+        let epoch = world.cache.epoch.load(Ordering::Relaxed);
+        let found = self
+            .entries
+            .iter()
+            .position(|e| e.key == key && e.world == world.uid);
+        let i = match found {
+            Some(i) => {
+                let e = &mut self.entries[i];
+                if e.epoch != epoch {
+                    // Keep the shared cache's recency right for tiles used only from here.
+                    world.touch(key);
+                    e.epoch = epoch;
+                }
+                e.used = clock;
+                i
+            }
+            None => {
+                let entry = LocalTile {
+                    world: world.uid,
+                    key,
+                    tile: world.tile(key.0, key.1),
+                    epoch,
+                    used: clock,
+                };
+                if self.entries.len() < LOCAL_TILES {
+                    self.entries.push(entry);
+                    self.entries.len() - 1
+                } else {
+                    let (i, _) = self
+                        .entries
+                        .iter()
+                        .enumerate()
+                        .min_by_key(|(_, e)| e.used)
+                        .unwrap_or((0, &self.entries[0]));
+                    self.entries[i] = entry;
+                    i
+                }
+            }
+        };
+        &self.entries[i].tile
+    }
+}
+
 /// A procedural world: terrain, trails, vegetation and rocks, lazily generated and cached.
 pub struct World {
     id: WorldId,
+    /// Process-unique number telling this world's entries apart in the per-thread tile caches.
+    uid: u64,
     pub(crate) terrain: Terrain,
     cache: TileCache,
     pub(crate) z_bounds: (f64, f64),
@@ -232,6 +313,7 @@ impl World {
         let sun = Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
         Self {
             id,
+            uid: NEXT_WORLD_UID.fetch_add(1, Ordering::Relaxed),
             terrain,
             cache: TileCache {
                 map: RwLock::new(HashMap::default()),
@@ -319,6 +401,19 @@ impl World {
             },
         );
         tile
+    }
+
+    /// Marks tile `key` as used now in the shared cache, if it is there.
+    fn touch(&self, key: (i32, i32)) {
+        let map = self
+            .cache
+            .map
+            .read()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some(e) = map.get(&key) {
+            e.stamp
+                .store(self.cache.epoch.load(Ordering::Relaxed), Ordering::Relaxed);
+        }
     }
 
     /// The tile containing `(x, y)`.
@@ -437,8 +532,18 @@ fn textured(
 
 impl Scene for World {
     fn cast(&self, ray: &Ray, t_min: f64, t_max: f64) -> Option<crate::scene::Hit> {
-        let (t, n, s, tile) = self.trace(ray, t_min, t_max)?;
-        Some(self.shade(ray, t, n, s, &tile))
+        let cast = |local: &mut LocalTiles| {
+            let (t, n, s, key) = self.trace(local, ray, t_min, t_max)?;
+            Some(self.shade(ray, t, n, s, local.get(self, key)))
+        };
+        LOCAL.with(|cell| match cell.try_borrow_mut() {
+            Ok(mut local) => cast(&mut local),
+            // Only reachable if casting ever re-entered itself; a private cache keeps it correct.
+            Err(_) => cast(&mut LocalTiles {
+                entries: Vec::new(),
+                clock: 0,
+            }),
+        })
     }
 
     fn sun_direction(&self) -> Vector3<f64> {

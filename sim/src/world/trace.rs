@@ -4,9 +4,9 @@
 
 use nalgebra::{Point3, Vector3};
 
-use super::World;
 use super::noise::{fast_floor, hash, unit};
 use super::tile::{BC, BLOCK, CELL, N, NB, NS, Object, SB, SUPER, Shape, TILE_SIZE, Tile, V};
+use super::{LocalTiles, World};
 use crate::scene::{Hit, Ray, SemanticClass};
 
 /// Longest distance a ray is followed, metres (callers passing an infinite `t_max` get this).
@@ -14,6 +14,19 @@ pub const MAX_RAY_LENGTH: f64 = 5000.0;
 
 /// Mean number of tall-grass stems a ray meets per metre inside a grass volume.
 pub(crate) const GRASS_DENSITY_PER_M: f64 = 4.0;
+
+/// `a.min(b)` for values known not to be NaN (a bare compare; `f64::min`'s NaN handling costs
+/// three extra instructions in the innermost loops).
+#[inline(always)]
+fn fmin(a: f64, b: f64) -> f64 {
+    if a < b { a } else { b }
+}
+
+/// `a.max(b)` for values known not to be NaN.
+#[inline(always)]
+fn fmax(a: f64, b: f64) -> f64 {
+    if a > b { a } else { b }
+}
 
 /// Visits, in ray order, the cells of a square grid of edge `s` crossed by the ray's horizontal
 /// projection over `[t0, t1]`, with cell indices clamped to `lo..=hi`. `f(i, j, ta, tb)` returns
@@ -47,7 +60,7 @@ fn dda(
     let (sj, mut nj, dtj) = step(d.y, j, o.y, inv.1);
     let mut ta = t0;
     loop {
-        let tb = ni.min(nj).min(t1).max(ta);
+        let tb = fmax(fmin(fmin(ni, nj), t1), ta);
         if f(i, j, ta, tb) {
             return true;
         }
@@ -71,6 +84,9 @@ fn dda(
         }
     }
 }
+
+/// A traced surface: distance, facing normal, surface and the key of the tile it lies in.
+pub(crate) type Traced = (f64, Vector3<f64>, Surface, (i32, i32));
 
 /// What the exact test hit.
 #[derive(Debug, Clone, Copy)]
@@ -263,10 +279,11 @@ impl World {
     /// The first surface along the ray within `(t_min, t_max]`, with the tile it lies in.
     pub(crate) fn trace(
         &self,
+        local: &mut LocalTiles,
         ray: &Ray,
         t_min: f64,
         t_max: f64,
-    ) -> Option<(f64, Vector3<f64>, Surface, std::sync::Arc<Tile>)> {
+    ) -> Option<Traced> {
         let o = ray.origin;
         let d = ray.dir.into_inner();
         let (zlo, zhi) = self.z_bounds;
@@ -284,13 +301,13 @@ impl World {
             return None;
         }
         let inv = (1.0 / d.x, 1.0 / d.y);
-        let zmin = |a: f64, b: f64| (o.z + d.z * a).min(o.z + d.z * b);
+        let zmin = |a: f64, b: f64| fmin(o.z + d.z * a, o.z + d.z * b);
         let mut best = Best {
             t: t1,
             hit: None,
             updates: 0,
         };
-        let mut best_tile: Option<std::sync::Arc<Tile>> = None;
+        let mut best_tile: Option<(i32, i32)> = None;
         let big = (i64::MIN / 4, i64::MIN / 4);
         let huge = (i64::MAX / 4, i64::MAX / 4);
         dda(
@@ -306,7 +323,8 @@ impl World {
                 if ta >= best.t {
                     return true;
                 }
-                let tile = self.tile(ti as i32, tj as i32);
+                let key = (ti as i32, tj as i32);
+                let tile = local.get(self, key);
                 if zmin(ta, tb) > f64::from(tile.tile_top) {
                     return false;
                 }
@@ -350,8 +368,8 @@ impl World {
                                 let lb = lbj * NB + lbi;
                                 let zm = zmin(ba, bb);
                                 if zm <= f64::from(tile.block_obj_top[lb]) {
-                                    let zr = (zm, (o.z + d.z * ba).max(o.z + d.z * bb));
-                                    self.block_objects(&tile, lbi, lbj, ray, t_min, zr, &mut best);
+                                    let zr = (zm, fmax(o.z + d.z * ba, o.z + d.z * bb));
+                                    self.block_objects(tile, lbi, lbj, ray, t_min, zr, &mut best);
                                 }
                                 if zm <= f64::from(tile.block_top[lb]) {
                                     let (ci0, cj0) = (bi * BC as i64, bj * BC as i64);
@@ -362,7 +380,7 @@ impl World {
                                         inv,
                                         CELL,
                                         ba,
-                                        bb.min(best.t),
+                                        fmin(bb, best.t),
                                         (ci0, cj0),
                                         (ci0 + BC as i64 - 1, cj0 + BC as i64 - 1),
                                         |ci, cj, ca, cb| {
@@ -377,13 +395,13 @@ impl World {
                                                 return false;
                                             }
                                             let hit = self.cell_test(
-                                                &tile,
+                                                tile,
                                                 lci,
                                                 lcj,
                                                 &o,
                                                 &d,
                                                 ca,
-                                                cb.min(best.t),
+                                                fmin(cb, best.t),
                                                 t_min,
                                             );
                                             if let Some((t, n, s)) = hit
@@ -404,7 +422,7 @@ impl World {
                     },
                 );
                 if best.updates != updates_before {
-                    best_tile = Some(tile.clone());
+                    best_tile = Some(key);
                 }
                 stop
             },
