@@ -1,0 +1,2 @@
+//! X-Racer update latency.
+fn main() {}

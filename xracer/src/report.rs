@@ -1,0 +1,1 @@
+//! Accuracy of X-Racer against the simulator's privileged truth (filled in below).
