@@ -716,7 +716,8 @@ impl Drive {
                     MapFrame::YawFixed,
                 )
                 .map_err(WorldError::from)?;
-                let truth = world.truth_map(&geometry)?;
+                let mut truth = world.truth_map(&geometry)?;
+                truth.set_timestamp_ns(stamp);
                 let msg = truth.to_map_set(
                     "world",
                     "sim",
@@ -811,6 +812,16 @@ mod tests {
         assert_eq!(counts["/odom"], 51);
         // Truth at 1 Hz over t = 0 ..= 1 s.
         assert_eq!(counts["/truth/map"], 2);
+        // Each truth map carries the stamp it is logged at.
+        for m in reader.read(&gridmap::recording::ReadFilter::new().topic("/truth/map")) {
+            let m = m.unwrap();
+            let msg: pb::MapSet = m.decode().unwrap();
+            let stamp = msg
+                .timestamp
+                .as_ref()
+                .and_then(rr_proto::timestamp_to_nanos);
+            assert_eq!(stamp, Some(m.log_time_ns));
+        }
         assert_eq!(counts["/tf_static"], 7);
         let meta = &reader.info().metadata[0];
         assert_eq!(meta.name, "rr-sim");
