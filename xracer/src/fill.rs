@@ -9,58 +9,92 @@
 /// sides, the nearest observed cell along any axis is used (nearest-neighbour filling). Linear
 /// bridges reproduce planes exactly, so the gaps between the rings of a sparse scan do not turn a
 /// uniform slope into terraces that the step and roughness risks would read as obstacles.
+///
+/// Cost: O(rows x cols): the nearest observed cell in each of the four directions comes from one
+/// sweep per direction, not from a search per cell.
 pub fn fill_gaps(data: &mut [f32], rows: usize, cols: usize, max_cells: usize) -> usize {
     if data.len() != rows * cols || max_cells == 0 {
         return 0;
     }
+    let reach = 3 * max_cells;
     let src = data.to_vec();
-    let mut filled = 0;
-    for r in 0..rows {
-        for c in 0..cols {
-            if !src[r * cols + c].is_nan() {
-                continue;
-            }
-            let probe = |dr: isize, dc: isize| -> Option<(f32, f32)> {
-                for k in 1..=3 * max_cells as isize {
-                    let (rr, cc) = (r as isize + dr * k, c as isize + dc * k);
-                    if rr < 0 || cc < 0 || rr >= rows as isize || cc >= cols as isize {
-                        return None;
-                    }
-                    let v = src[rr as usize * cols + cc as usize];
-                    if !v.is_nan() {
-                        return Some((v, k as f32));
-                    }
-                }
-                None
+    // Nearest observed cell before/after each cell along rows and along columns, as
+    // (value, distance); distance 0 = none within reach.
+    let none = (f32::NAN, 0u16);
+    let sweep = |get: &dyn Fn(usize) -> f32,
+                 n: usize,
+                 out_lo: &mut [(f32, u16)],
+                 out_hi: &mut [(f32, u16)]| {
+        let mut last: Option<(f32, usize)> = None;
+        for i in 0..n {
+            let v = get(i);
+            out_lo[i] = match last {
+                Some((z, j)) if i - j <= reach => (z, (i - j) as u16),
+                _ => none,
             };
-            let axes = [(probe(0, -1), probe(0, 1)), (probe(-1, 0), probe(1, 0))];
-            let (mut sum, mut wsum) = (0.0f32, 0.0f32);
-            let mut nearest: Option<(f32, f32)> = None;
-            for (a, b) in axes {
-                if let (Some((za, da)), Some((zb, db))) = (a, b) {
-                    let span = da + db;
-                    sum += (za * db + zb * da) / span / span;
-                    wsum += 1.0 / span;
-                }
-                for (z, d) in [a, b].into_iter().flatten() {
-                    if nearest.is_none_or(|(_, dn)| d < dn) {
-                        nearest = Some((z, d));
-                    }
-                }
-            }
-            if nearest.is_none_or(|(_, d)| d > max_cells as f32) {
-                continue;
-            }
-            let v = if wsum > 0.0 {
-                Some(sum / wsum)
-            } else {
-                nearest.map(|(z, _)| z)
-            };
-            if let Some(v) = v {
-                data[r * cols + c] = v;
-                filled += 1;
+            if !v.is_nan() {
+                last = Some((v, i));
             }
         }
+        last = None;
+        for i in (0..n).rev() {
+            let v = get(i);
+            out_hi[i] = match last {
+                Some((z, j)) if j - i <= reach => (z, (j - i) as u16),
+                _ => none,
+            };
+            if !v.is_nan() {
+                last = Some((v, i));
+            }
+        }
+    };
+    let mut left = vec![none; rows * cols];
+    let mut right = vec![none; rows * cols];
+    for r in 0..rows {
+        let row = &src[r * cols..(r + 1) * cols];
+        sweep(
+            &|i| row[i],
+            cols,
+            &mut left[r * cols..(r + 1) * cols],
+            &mut right[r * cols..(r + 1) * cols],
+        );
+    }
+    let mut down = vec![none; rows * cols];
+    let mut up = vec![none; rows * cols];
+    let (mut lo, mut hi) = (vec![none; rows], vec![none; rows]);
+    for c in 0..cols {
+        sweep(&|i| src[i * cols + c], rows, &mut lo, &mut hi);
+        for r in 0..rows {
+            down[r * cols + c] = lo[r];
+            up[r * cols + c] = hi[r];
+        }
+    }
+    let mut filled = 0;
+    for (k, out) in data.iter_mut().enumerate() {
+        if !src[k].is_nan() {
+            continue;
+        }
+        let (mut sum, mut wsum) = (0.0f32, 0.0f32);
+        let mut nearest: Option<(f32, u16)> = None;
+        for (a, b) in [(left[k], right[k]), (down[k], up[k])] {
+            if a.1 > 0 && b.1 > 0 {
+                let (da, db) = (f32::from(a.1), f32::from(b.1));
+                let span = da + db;
+                sum += (a.0 * db + b.0 * da) / span / span;
+                wsum += 1.0 / span;
+            }
+            for s in [a, b] {
+                if s.1 > 0 && nearest.is_none_or(|n| s.1 < n.1) {
+                    nearest = Some(s);
+                }
+            }
+        }
+        let Some(n) = nearest else { continue };
+        if usize::from(n.1) > max_cells {
+            continue;
+        }
+        *out = if wsum > 0.0 { sum / wsum } else { n.0 };
+        filled += 1;
     }
     filled
 }

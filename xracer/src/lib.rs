@@ -327,6 +327,7 @@ pub struct XRacer {
     epoch_ns: Option<u64>,
     stats: InputStats,
     warned_geometry_only: bool,
+    last_prune: Option<f32>,
     sequence: u64,
 }
 
@@ -351,6 +352,7 @@ impl XRacer {
             epoch_ns: None,
             stats: InputStats::default(),
             warned_geometry_only: false,
+            last_prune: None,
             sequence: 0,
             config,
         })
@@ -668,7 +670,15 @@ impl XRacer {
             reliability_points: c.reliability_points as f32,
         };
         let layers = self.map.extract(ix0, iy0, cells, cells, t, &params);
-        self.map.prune(t, c.prune_weight as f32, vx, vy);
+        // Pruning walks every column; once a second bounds the memory just as well.
+        if self
+            .last_prune
+            .is_none_or(|last| t - last >= 1.0 || t < last)
+        {
+            self.map.prune(t, c.prune_weight as f32, vx, vy);
+            self.last_prune = Some(t);
+        }
+
         // Cell (0, 0) is world cell (ix0, iy0): the centre lies on a cell corner of the voxel
         // grid, so map cells and voxel columns coincide.
         let center = PlanarPose::new(f64::from(vx) * res, f64::from(vy) * res, 0.0, 0.0);

@@ -29,9 +29,27 @@ impl Voxel {
         if t <= self.t {
             1.0
         } else {
-            (-(t - self.t) / half_life).exp2()
+            exp2_neg((t - self.t) / half_life)
         }
     }
+}
+
+/// `2^(−x)` for `x ≥ 0` to a relative error below 2e-5: the integer part goes into the exponent
+/// bits, the fraction through a degree-5 polynomial. Decay factors are taken for every voxel of
+/// every column on every map; `f32::exp2` there cost about a fifth of the extraction.
+#[inline]
+fn exp2_neg(x: f32) -> f32 {
+    if !(x < 126.0) {
+        return if x.is_nan() { f32::NAN } else { 0.0 };
+    }
+    let i = x.round();
+    // 2^(−x) = 2^(−i) · 2^(i − x), with i − x in [−0.5, 0.5]: the degree-5 Taylor series of
+    // 2^f = e^(f ln 2) is then within 3e-6.
+    let f = i - x;
+    let p = 1.0
+        + f * (0.693_147_2
+            + f * (0.240_226_5 + f * (0.055_504_1 + f * (0.009_618_1 + f * 0.001_333_4))));
+    p * f32::from_bits(((127 - i as i32) as u32) << 23)
 }
 
 /// One map column: its world cell key and its voxels sorted by height.
@@ -238,15 +256,15 @@ impl VoxelMap {
             (col.key == Some((ix, iy))).then_some(col)
         };
         let height = |v: &Voxel| v.iz as f32 * res + v.sum_dz / v.w;
-        // Pass 1: the lowest occupied voxel of every column.
-        let mut lowest = vec![f32::NAN; rows * cols];
-        lowest
+        // Pass 1: the surface of every column: (first voxel above it, height, weight).
+        let mut surfaces: Vec<Option<(u32, f32, f32)>> = vec![None; rows * cols];
+        surfaces
             .par_chunks_mut(cols)
             .enumerate()
             .for_each(|(r, out)| {
                 for (c, o) in out.iter_mut().enumerate() {
-                    if let Some(col) = column(r, c)
-                        && let Some((_, z, _)) = surface(
+                    if let Some(col) = column(r, c) {
+                        *o = surface(
                             &col.voxels,
                             t,
                             half_life,
@@ -254,11 +272,14 @@ impl VoxelMap {
                             res,
                             f32::INFINITY,
                         )
-                    {
-                        *o = z;
+                        .map(|(above, z, w)| (above as u32, z, w));
                     }
                 }
             });
+        let lowest: Vec<f32> = surfaces
+            .iter()
+            .map(|s| s.map_or(f32::NAN, |(_, z, _)| z))
+            .collect();
         // Pass 2: the ground reference, the lowest surface within the reference radius; voxels
         // more than the canopy clearance above it are overhang (canopy) and ignored.
         let reference = min_filter(&lowest, rows, cols, p.reference_radius_cells);
@@ -305,11 +326,13 @@ impl VoxelMap {
                         continue;
                     }
                     let ceiling = z_ref + p.canopy_clearance_m;
-                    let Some((above, z0, w0)) =
-                        surface(&col.voxels, t, half_life, p.occupied_weight, res, ceiling)
-                    else {
+                    let Some((above, z0, w0)) = surfaces[r * cols + c] else {
                         continue;
                     };
+                    if z0 > ceiling {
+                        continue;
+                    }
+                    let above = above as usize;
                     // The surface's own class: a bush or a low rock is the ground here;
                     // unlabelled ground is not an obstacle.
                     let lowest = col
@@ -433,6 +456,18 @@ mod tests {
             dz: z - iz as f32 * 0.2,
             label,
         }
+    }
+
+    #[test]
+    fn fast_decay_matches_exp2() {
+        for k in 0..20_000 {
+            let x = k as f32 * 0.005;
+            let (a, b) = (exp2_neg(x), (-x).exp2());
+            assert!((a - b).abs() <= 2e-5 * b, "x {x}: {a} vs {b}");
+        }
+        assert_eq!(exp2_neg(0.0), 1.0);
+        assert_eq!(exp2_neg(500.0), 0.0);
+        assert_eq!(exp2_neg(f32::INFINITY), 0.0);
     }
 
     #[test]
