@@ -16,7 +16,7 @@ pub fn fill_gaps(data: &mut [f32], rows: usize, cols: usize, max_cells: usize) -
     if data.len() != rows * cols || max_cells == 0 {
         return 0;
     }
-    let reach = 3 * max_cells;
+    let reach = 3 * max_cells.min(10_000);
     let src = data.to_vec();
     // Nearest observed cell before/after each cell along rows and along columns, as
     // (value, distance); distance 0 = none within reach.
@@ -26,9 +26,9 @@ pub fn fill_gaps(data: &mut [f32], rows: usize, cols: usize, max_cells: usize) -
                  out_lo: &mut [(f32, u16)],
                  out_hi: &mut [(f32, u16)]| {
         let mut last: Option<(f32, usize)> = None;
-        for i in 0..n {
+        for (i, slot) in out_lo.iter_mut().enumerate().take(n) {
             let v = get(i);
-            out_lo[i] = match last {
+            *slot = match last {
                 Some((z, j)) if i - j <= reach => (z, (i - j) as u16),
                 _ => none,
             };

@@ -39,8 +39,11 @@ impl Voxel {
 /// every column on every map; `f32::exp2` there cost about a fifth of the extraction.
 #[inline]
 fn exp2_neg(x: f32) -> f32 {
-    if !(x < 126.0) {
-        return if x.is_nan() { f32::NAN } else { 0.0 };
+    if x.is_nan() {
+        return f32::NAN;
+    }
+    if x >= 126.0 {
+        return 0.0;
     }
     let i = x.round();
     // 2^(−x) = 2^(−i) · 2^(i − x), with i − x in [−0.5, 0.5]: the degree-5 Taylor series of
