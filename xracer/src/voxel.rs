@@ -50,7 +50,7 @@ fn exp2_neg(x: f32) -> f32 {
     // 2^f = e^(f ln 2) is then within 3e-6.
     let f = i - x;
     let p = 1.0
-        + f * (0.693_147_2
+        + f * (std::f32::consts::LN_2
             + f * (0.240_226_5 + f * (0.055_504_1 + f * (0.009_618_1 + f * 0.001_333_4))));
     p * f32::from_bits(((127 - i as i32) as u32) << 23)
 }
