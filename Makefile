@@ -19,8 +19,9 @@ export RR_PYTHON := $(VENV)/bin/python
 export CARGO_TERM_COLOR ?= always
 
 DEMO_OUT ?= $(CURDIR)/out/demo
+REPORT_OUT ?= $(CURDIR)/out/xracer-report
 
-.PHONY: help setup build test lint unit demo bench clean distclean
+.PHONY: help setup build test lint unit demo bench xracer-report clean distclean
 
 help:
 	@echo "make demo | make test | make bench | make build | make clean"
@@ -43,7 +44,7 @@ unit: setup
 test: lint unit
 
 demo: setup
-	cargo build --release --locked -p rr-gridmap -p rr-sim --bins
+	cargo build --release --locked -p rr-gridmap -p rr-sim -p rr-xracer --bins
 	target/release/rr-recording demo --out $(DEMO_OUT)
 	target/release/rr-sim record --world oak-savanna:7 --route trail --duration 10s --preset cpu \
 	  --out $(DEMO_OUT)/sim_oak-savanna-7.mcap
@@ -52,9 +53,22 @@ demo: setup
 	  --out $(DEMO_OUT)/gallery
 	target/release/rr-sim map --world oak-savanna:7 --duration 10s --size 300 \
 	  --out $(DEMO_OUT)/gallery/map.png
+	target/release/rr-xracer run $(DEMO_OUT)/sim_oak-savanna-7.mcap --out $(DEMO_OUT)/xracer.mcap
+	target/release/rr-xracer report --drive $(DEMO_OUT)/sim_oak-savanna-7.mcap
+
+# X-Racer's accuracy table in xracer/README.md: a held-out drive (test seed 9001, never used
+# while tuning) against the simulator's truth.
+xracer-report: setup
+	cargo build --release --locked -p rr-sim -p rr-xracer --bins
+	mkdir -p $(REPORT_OUT)
+	target/release/rr-sim record --world oak-savanna:9001 --route trail --duration 40s \
+	  --preset cpu --out $(REPORT_OUT)/heldout.mcap
+	target/release/rr-xracer report --drive $(REPORT_OUT)/heldout.mcap --preset cpu \
+	  --out $(REPORT_OUT)/accuracy.md
+	python3 scripts/splice-section xracer/README.md accuracy $(REPORT_OUT)/accuracy.md
 
 bench: setup
-	cargo bench --locked -p rr-gridmap -p rr-sim --benches
+	cargo bench --locked -p rr-gridmap -p rr-sim -p rr-xracer --benches
 
 clean:
 	cargo clean

@@ -89,6 +89,7 @@ fn run(name: &str, rig: LidarRig, config: XRacerConfig, sweeps: u64, warmup: u64
     });
     let mut next_odom = 0u64;
     let mut times = Vec::new();
+    let mut parts = xracer::UpdateTimings::default();
     for (k, (t0, labels, clouds)) in inputs.iter().enumerate() {
         // Odometry at 100 Hz up to the end of this sweep, as a live vehicle would have it.
         while (next_odom as f64) * 0.01 <= t0 + 0.1 + 1e-9 {
@@ -113,17 +114,29 @@ fn run(name: &str, rig: LidarRig, config: XRacerConfig, sweeps: u64, warmup: u64
         std::hint::black_box(&maps);
         if k as u64 >= warmup {
             times.push(ms);
+            let t = xr.last_timings();
+            parts.points_ms += t.points_ms;
+            parts.integrate_ms += t.integrate_ms;
+            parts.extract_ms += t.extract_ms;
+            parts.fill_ms += t.fill_ms;
+            parts.risk_ms += t.risk_ms;
         }
     }
     let g = xr.config();
+    let n = times.len().max(1) as f64;
     println!(
-        "| {name} | {:.0} m at {} m ({} cells) | {points} | {} | {:.1} | {:.1} | {:.0} | {:.0} |",
+        "| {name} | {:.0} m at {} m ({} cells) | {points} | {} | {:.1} | {:.1} | {:.1} / {:.1} / {:.1} / {:.1} / {:.1} | {:.0} | {:.0} |",
         g.size_m,
         g.resolution_m,
         g.cells() * g.cells(),
         times.len(),
         quantile(&times, 0.5),
         quantile(&times, 0.99),
+        parts.points_ms / n,
+        parts.integrate_ms / n,
+        parts.extract_ms / n,
+        parts.fill_ms / n,
+        parts.risk_ms / n,
         xr.voxel_map().heap_bytes() as f64 / (1024.0 * 1024.0),
         peak_rss_mib()
     );
@@ -136,9 +149,9 @@ fn main() {
         "\n### X-Racer update latency (oak-savanna:7 trail, 8 m/s, 3 LiDARs + 4 label images)\n"
     );
     println!(
-        "| preset | map | points per update | updates | p50 ms | p99 ms | voxel map MiB | peak RSS MiB |"
+        "| preset | map | points per update | updates | p50 ms | p99 ms | mean ms: points / voxels / columns / fill / risk | voxel map MiB | peak RSS MiB |"
     );
-    println!("|---|---|---:|---:|---:|---:|---:|---:|");
+    println!("|---|---|---:|---:|---:|---:|---|---:|---:|");
     run("cpu", LidarRig::cpu(1), XRacerConfig::cpu(), sweeps, warmup);
     run(
         "paper",

@@ -1,5 +1,7 @@
 //! Filling the gaps between LiDAR rings before the risk computation.
 
+use rayon::prelude::*;
+
 /// Fills unknown (NaN) cells of a row-major `rows x cols` elevation layer that lie within
 /// `max_cells` (along a grid axis) of observed cells, and returns how many were filled.
 ///
@@ -18,16 +20,12 @@ pub fn fill_gaps(data: &mut [f32], rows: usize, cols: usize, max_cells: usize) -
     }
     let reach = 3 * max_cells.min(10_000);
     let src = data.to_vec();
-    // Nearest observed cell before/after each cell along rows and along columns, as
-    // (value, distance); distance 0 = none within reach.
+    // Nearest observed cell before/after each cell of a line, as (value, distance); distance 0
+    // means none within reach.
     let none = (f32::NAN, 0u16);
-    let sweep = |get: &dyn Fn(usize) -> f32,
-                 n: usize,
-                 out_lo: &mut [(f32, u16)],
-                 out_hi: &mut [(f32, u16)]| {
+    let sweep = |line: &[f32], lo: &mut [(f32, u16)], hi: &mut [(f32, u16)]| {
         let mut last: Option<(f32, usize)> = None;
-        for (i, slot) in out_lo.iter_mut().enumerate().take(n) {
-            let v = get(i);
+        for (i, (slot, &v)) in lo.iter_mut().zip(line).enumerate() {
             *slot = match last {
                 Some((z, j)) if i - j <= reach => (z, (i - j) as u16),
                 _ => none,
@@ -37,9 +35,8 @@ pub fn fill_gaps(data: &mut [f32], rows: usize, cols: usize, max_cells: usize) -
             }
         }
         last = None;
-        for i in (0..n).rev() {
-            let v = get(i);
-            out_hi[i] = match last {
+        for (i, (slot, &v)) in hi.iter_mut().zip(line).enumerate().rev() {
+            *slot = match last {
                 Some((z, j)) if j - i <= reach => (z, (j - i) as u16),
                 _ => none,
             };
@@ -48,55 +45,63 @@ pub fn fill_gaps(data: &mut [f32], rows: usize, cols: usize, max_cells: usize) -
             }
         }
     };
+    // Rows in parallel; columns as rows of the transposed layer.
     let mut left = vec![none; rows * cols];
     let mut right = vec![none; rows * cols];
-    for r in 0..rows {
-        let row = &src[r * cols..(r + 1) * cols];
-        sweep(
-            &|i| row[i],
-            cols,
-            &mut left[r * cols..(r + 1) * cols],
-            &mut right[r * cols..(r + 1) * cols],
-        );
-    }
+    left.par_chunks_mut(cols)
+        .zip(right.par_chunks_mut(cols))
+        .zip(src.par_chunks(cols))
+        .for_each(|((lo, hi), line)| sweep(line, lo, hi));
+    let mut transposed = vec![f32::NAN; rows * cols];
+    transposed
+        .par_chunks_mut(rows)
+        .enumerate()
+        .for_each(|(c, line)| {
+            for (r, v) in line.iter_mut().enumerate() {
+                *v = src[r * cols + c];
+            }
+        });
     let mut down = vec![none; rows * cols];
     let mut up = vec![none; rows * cols];
-    let (mut lo, mut hi) = (vec![none; rows], vec![none; rows]);
-    for c in 0..cols {
-        sweep(&|i| src[i * cols + c], rows, &mut lo, &mut hi);
-        for r in 0..rows {
-            down[r * cols + c] = lo[r];
-            up[r * cols + c] = hi[r];
-        }
-    }
-    let mut filled = 0;
-    for (k, out) in data.iter_mut().enumerate() {
-        if !src[k].is_nan() {
-            continue;
-        }
-        let (mut sum, mut wsum) = (0.0f32, 0.0f32);
-        let mut nearest: Option<(f32, u16)> = None;
-        for (a, b) in [(left[k], right[k]), (down[k], up[k])] {
-            if a.1 > 0 && b.1 > 0 {
-                let (da, db) = (f32::from(a.1), f32::from(b.1));
-                let span = da + db;
-                sum += (a.0 * db + b.0 * da) / span / span;
-                wsum += 1.0 / span;
-            }
-            for s in [a, b] {
-                if s.1 > 0 && nearest.is_none_or(|n| s.1 < n.1) {
-                    nearest = Some(s);
+    down.par_chunks_mut(rows)
+        .zip(up.par_chunks_mut(rows))
+        .zip(transposed.par_chunks(rows))
+        .for_each(|((lo, hi), line)| sweep(line, lo, hi));
+    data.par_chunks_mut(cols)
+        .enumerate()
+        .map(|(r, out)| {
+            let mut filled = 0;
+            for (c, o) in out.iter_mut().enumerate() {
+                let k = r * cols + c;
+                if !src[k].is_nan() {
+                    continue;
                 }
+                let kt = c * rows + r;
+                let (mut sum, mut wsum) = (0.0f32, 0.0f32);
+                let mut nearest: Option<(f32, u16)> = None;
+                for (a, b) in [(left[k], right[k]), (down[kt], up[kt])] {
+                    if a.1 > 0 && b.1 > 0 {
+                        let (da, db) = (f32::from(a.1), f32::from(b.1));
+                        let span = da + db;
+                        sum += (a.0 * db + b.0 * da) / span / span;
+                        wsum += 1.0 / span;
+                    }
+                    for s in [a, b] {
+                        if s.1 > 0 && nearest.is_none_or(|n| s.1 < n.1) {
+                            nearest = Some(s);
+                        }
+                    }
+                }
+                let Some(n) = nearest else { continue };
+                if usize::from(n.1) > max_cells {
+                    continue;
+                }
+                *o = if wsum > 0.0 { sum / wsum } else { n.0 };
+                filled += 1;
             }
-        }
-        let Some(n) = nearest else { continue };
-        if usize::from(n.1) > max_cells {
-            continue;
-        }
-        *out = if wsum > 0.0 { sum / wsum } else { n.0 };
-        filled += 1;
-    }
-    filled
+            filled
+        })
+        .sum()
 }
 
 #[cfg(test)]

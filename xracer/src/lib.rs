@@ -58,9 +58,11 @@ pub mod report;
 pub mod voxel;
 
 use std::collections::HashMap;
+use std::time::Instant;
 
 use gridmap::{GridGeometry, GridMap, LayerEncoding, LayerKind, MapFrame, PlanarPose};
 use nalgebra::{Isometry3, Point3, Vector3};
+use rayon::prelude::*;
 use rr_proto::foxglove;
 use rr_proto::roadrunner::v1 as pb;
 use sim::scene::SemanticClass;
@@ -159,6 +161,22 @@ pub struct InputStats {
     pub bad_clouds: u64,
     /// Other rejected messages (bad calibration, image, transform, missing pose).
     pub other_rejections: u64,
+}
+
+/// Where the time of the last update went, milliseconds: the clouds integrated since the
+/// previous map (decoding, filtering, deskewing, labelling, voxel updates) and the map itself.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct UpdateTimings {
+    /// Decoding, filtering, deskewing and labelling the points.
+    pub points_ms: f64,
+    /// Voxel map updates.
+    pub integrate_ms: f64,
+    /// Column extraction (and pruning, once a second).
+    pub extract_ms: f64,
+    /// Gap filling.
+    pub fill_ms: f64,
+    /// Risk layers.
+    pub risk_ms: f64,
 }
 
 /// The point filter of step 1.
@@ -328,6 +346,8 @@ pub struct XRacer {
     stats: InputStats,
     warned_geometry_only: bool,
     last_prune: Option<f32>,
+    pending: UpdateTimings,
+    last_timings: UpdateTimings,
     sequence: u64,
 }
 
@@ -353,6 +373,8 @@ impl XRacer {
             stats: InputStats::default(),
             warned_geometry_only: false,
             last_prune: None,
+            pending: UpdateTimings::default(),
+            last_timings: UpdateTimings::default(),
             sequence: 0,
             config,
         })
@@ -366,6 +388,11 @@ impl XRacer {
     /// What was dropped so far, by reason.
     pub fn stats(&self) -> &InputStats {
         &self.stats
+    }
+
+    /// Where the time of the last [`XRacer::maps`] update went.
+    pub fn last_timings(&self) -> UpdateTimings {
+        self.last_timings
     }
 
     /// The voxel map.
@@ -509,15 +536,18 @@ impl XRacer {
 
     /// Filters, deskews, labels and integrates one LiDAR sweep.
     pub fn add_point_cloud(&mut self, cloud: &foxglove::PointCloud) -> Result<(), XRacerError> {
+        let started = Instant::now();
         let decoded = match decode_point_cloud(cloud) {
             Ok(d) => d,
             Err(e) => return self.reject(e),
         };
+        self.pending.points_ms += ms(started);
         self.add_decoded_cloud(&decoded)
     }
 
     /// [`XRacer::add_point_cloud`] for an already decoded cloud.
     pub fn add_decoded_cloud(&mut self, cloud: &DecodedCloud) -> Result<(), XRacerError> {
+        let started = Instant::now();
         if let Some(&last) = self.last_cloud.get(&cloud.frame_id)
             && cloud.stamp_ns <= last
         {
@@ -568,76 +598,101 @@ impl XRacer {
             vehicle.translation.z - 0.5 * self.config.height_m,
             vehicle.translation.z + 0.5 * self.config.height_m,
         );
-        let mut points = Vec::with_capacity(cloud.points.len());
-        let mut pose_cache: Option<(u64, Isometry3<f64>)> = None;
-        let mut st = InputStats::default();
-        for p in &cloud.points {
-            st.points_in += 1;
-            let base = extrinsic * p.position.cast::<f64>();
-            if let Err(d) = self.filter.check(&p.position, &base, p.intensity) {
-                match d {
-                    Dropped::Invalid => st.invalid_points += 1,
-                    Dropped::SelfReturn => st.self_points += 1,
-                    Dropped::Dust => st.dust_points += 1,
-                }
-                continue;
-            }
-            // Deskew: the pose at the point's own firing time, to 1 ms.
-            let dt = if p.time.is_finite() && p.time >= 0.0 {
-                (f64::from(p.time) * 1e3).round() as u64 * 1_000_000
-            } else {
-                0
-            };
-            let t = cloud.stamp_ns + dt;
-            let pose = match pose_cache {
-                Some((tc, pose)) if tc == t => pose,
-                _ => {
-                    let pose = self.poses.at(t).unwrap_or(vehicle);
-                    pose_cache = Some((t, pose));
-                    pose
-                }
-            };
-            let w = pose * base;
-            if w.z < z_lo || w.z > z_hi {
-                st.outside_points += 1;
-                continue;
-            }
-            let (ix, iy) = cell_of(w.x, w.y, res);
-            if (ix - cx).abs() >= half || (iy - cy).abs() >= half {
-                st.outside_points += 1;
-                continue;
-            }
-            let iz = (w.z / res).floor() as i32;
-            let mut label = UNLABELLED;
-            let mut best = 0.0;
-            for (k, odom_to_cam, img) in &cams {
-                let pc = odom_to_cam * w;
-                let v = Vector3::new(pc.x, pc.y, pc.z);
-                if let Some((u, vv)) = k.project(&v) {
-                    let centrality = pc.z / v.norm();
-                    if centrality > best
-                        && let Some(l) = img.at(u, vv)
-                        && l != SemanticClass::Sky as u8
-                    {
-                        best = centrality;
-                        label = l;
+        let filter = &self.filter;
+        let poses = &self.poses;
+        let stamp = cloud.stamp_ns;
+        // Chunks in parallel, concatenated in order, so the result does not depend on threads.
+        let chunks: Vec<(Vec<MapPoint>, InputStats)> = cloud
+            .points
+            .par_chunks(4096)
+            .map(|chunk| {
+                let mut points = Vec::with_capacity(chunk.len());
+                let mut pose_cache: Option<(u64, Isometry3<f64>)> = None;
+                let mut st = InputStats::default();
+                for p in chunk {
+                    st.points_in += 1;
+                    let base = extrinsic * p.position.cast::<f64>();
+                    if let Err(d) = filter.check(&p.position, &base, p.intensity) {
+                        match d {
+                            Dropped::Invalid => st.invalid_points += 1,
+                            Dropped::SelfReturn => st.self_points += 1,
+                            Dropped::Dust => st.dust_points += 1,
+                        }
+                        continue;
                     }
+                    // Deskew: the pose at the point's own firing time, to 1 ms.
+                    let dt = if p.time.is_finite() && p.time >= 0.0 {
+                        (f64::from(p.time) * 1e3).round() as u64 * 1_000_000
+                    } else {
+                        0
+                    };
+                    let t = stamp + dt;
+                    let pose = match pose_cache {
+                        Some((tc, pose)) if tc == t => pose,
+                        _ => {
+                            let pose = poses.at(t).unwrap_or(vehicle);
+                            pose_cache = Some((t, pose));
+                            pose
+                        }
+                    };
+                    let w = pose * base;
+                    if w.z < z_lo || w.z > z_hi {
+                        st.outside_points += 1;
+                        continue;
+                    }
+                    let (ix, iy) = cell_of(w.x, w.y, res);
+                    if (ix - cx).abs() >= half || (iy - cy).abs() >= half {
+                        st.outside_points += 1;
+                        continue;
+                    }
+                    let iz = (w.z / res).floor() as i32;
+                    let mut label = UNLABELLED;
+                    let mut best = 0.0;
+                    for (k, odom_to_cam, img) in &cams {
+                        let pc = odom_to_cam * w;
+                        let v = Vector3::new(pc.x, pc.y, pc.z);
+                        if let Some((u, vv)) = k.project(&v) {
+                            let centrality = pc.z / v.norm();
+                            if centrality > best
+                                && let Some(l) = img.at(u, vv)
+                                && l != SemanticClass::Sky as u8
+                            {
+                                best = centrality;
+                                label = l;
+                            }
+                        }
+                    }
+                    if label != UNLABELLED {
+                        st.labelled_points += 1;
+                    }
+                    points.push(MapPoint {
+                        ix,
+                        iy,
+                        iz,
+                        dz: (w.z - f64::from(iz) * res) as f32,
+                        label,
+                    });
                 }
-            }
-            if label != UNLABELLED {
-                st.labelled_points += 1;
-            }
-            points.push(MapPoint {
-                ix,
-                iy,
-                iz,
-                dz: (w.z - f64::from(iz) * res) as f32,
-                label,
-            });
+                (points, st)
+            })
+            .collect();
+        let mut points = Vec::with_capacity(cloud.points.len());
+        let mut st = InputStats::default();
+        for (p, s) in chunks {
+            points.extend(p);
+            st.points_in += s.points_in;
+            st.invalid_points += s.invalid_points;
+            st.self_points += s.self_points;
+            st.dust_points += s.dust_points;
+            st.outside_points += s.outside_points;
+            st.labelled_points += s.labelled_points;
         }
         st.integrated_points = points.len() as u64;
         let t = self.clock(cloud.stamp_ns);
+        self.pending.points_ms += ms(started);
+        let started = Instant::now();
         self.map.integrate(&points, t);
+        self.pending.integrate_ms += ms(started);
         let s = &mut self.stats;
         s.clouds += 1;
         s.points_in += st.points_in;
@@ -669,6 +724,7 @@ impl XRacer {
             unlabelled_hard: c.unlabelled_hard as f32,
             reliability_points: c.reliability_points as f32,
         };
+        let started = Instant::now();
         let layers = self.map.extract(ix0, iy0, cells, cells, t, &params);
         // Pruning walks every column; once a second bounds the memory just as well.
         if self
@@ -683,9 +739,13 @@ impl XRacer {
         // grid, so map cells and voxel columns coincide.
         let center = PlanarPose::new(f64::from(vx) * res, f64::from(vy) * res, 0.0, 0.0);
         let geometry = GridGeometry::new(cells, cells, res, center, MapFrame::YawFixed)?;
+        let extract_ms = ms(started);
+        let started = Instant::now();
         let mut filled = layers.elevation.clone();
         let fill_cells = (c.fill_distance_m / res).round() as usize;
         fill::fill_gaps(&mut filled, cells, cells, fill_cells);
+        let fill_ms = ms(started);
+        let started = Instant::now();
         let risk = gridmap::risk::compute(
             &filled,
             cells,
@@ -695,6 +755,7 @@ impl XRacer {
             Some(&layers.soft),
             &c.risk,
         )?;
+        let risk_ms = ms(started);
         let hazard: Vec<f32> = risk
             .wheel
             .iter()
@@ -718,12 +779,23 @@ impl XRacer {
         map.add_layer_data("observation_count", LayerKind::Scalar, layers.count)?;
         map.add_layer_data("hazard", LayerKind::Scalar, hazard)?;
         self.sequence += 1;
+        self.last_timings = UpdateTimings {
+            extract_ms,
+            fill_ms,
+            risk_ms,
+            ..std::mem::take(&mut self.pending)
+        };
         Ok(XRacerMaps {
             map,
             vehicle: PlanarPose::gravity_aligned(&vehicle),
             sequence: self.sequence,
         })
     }
+}
+
+/// Milliseconds since `t`.
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
 }
 
 /// The world cell containing `(x, y)`.

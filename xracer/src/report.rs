@@ -106,6 +106,10 @@ pub struct AccuracyReport {
     pub bands: Vec<BandStats>,
     /// The X-Racer run.
     pub run: RunSummary,
+    /// Within 15 m: X-Racer false hazards by the truth class of the cell.
+    pub false_hazards_by_class: BTreeMap<String, u64>,
+    /// Within 15 m: missed truth hazards by the truth class of the cell.
+    pub missed_hazards_by_class: BTreeMap<String, u64>,
 }
 
 impl AccuracyReport {
@@ -164,6 +168,19 @@ impl AccuracyReport {
             out.push_str(&row(format!("{lo:.0}–{:.0} m", lo + BAND_M), b));
         }
         out.push_str(&row("**< 15 m**".into(), &self.within(15.0)));
+        let list = |m: &BTreeMap<String, u64>| {
+            let mut v: Vec<_> = m.iter().collect();
+            v.sort_by(|a, b| b.1.cmp(a.1));
+            v.iter()
+                .map(|(k, n)| format!("{k} {n}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        out.push_str(&format!(
+            "\nWithin 15 m, false hazards by true class: {}; missed hazards by true class: {}.\n",
+            list(&self.false_hazards_by_class),
+            list(&self.missed_hazards_by_class)
+        ));
         out
     }
 }
@@ -228,6 +245,8 @@ pub fn accuracy(
     let fatal = config.risk.fatal_risk as f32;
     let mut bands: Vec<BandStats> = Vec::new();
     let mut compared = 0u64;
+    let mut false_by_class: BTreeMap<String, u64> = BTreeMap::new();
+    let mut missed_by_class: BTreeMap<String, u64> = BTreeMap::new();
     let run = run_over(
         drive,
         config,
@@ -258,8 +277,11 @@ pub fn accuracy(
             };
             let tg = *truth_map.geometry();
             let z0 = tg.center().z;
-            let (Ok(t_elev), Ok(t_risk)) = (truth_map.layer("elevation"), truth_map.layer("risk"))
-            else {
+            let (Ok(t_elev), Ok(t_risk), Ok(t_class)) = (
+                truth_map.layer("elevation"),
+                truth_map.layer("risk"),
+                truth_map.layer("class"),
+            ) else {
                 return Ok(());
             };
             let v = maps.vehicle;
@@ -292,10 +314,26 @@ pub fn accuracy(
                     }
                     let truth_hazard = !t.is_nan() && t >= fatal;
                     let xr_hazard = !x.is_nan() && x >= fatal;
+                    let near = (band as f64 + 1.0) * BAND_M <= 15.0;
+                    let class_name = || {
+                        sim::scene::SemanticClass::from_label(t_class[tk] as u8)
+                            .map_or("unknown", |c| c.name())
+                            .to_string()
+                    };
                     match (truth_hazard, xr_hazard) {
                         (true, true) => b.true_positives += 1,
-                        (false, true) => b.false_positives += 1,
-                        (true, false) => b.false_negatives += 1,
+                        (false, true) => {
+                            b.false_positives += 1;
+                            if near {
+                                *false_by_class.entry(class_name()).or_default() += 1;
+                            }
+                        }
+                        (true, false) => {
+                            b.false_negatives += 1;
+                            if near {
+                                *missed_by_class.entry(class_name()).or_default() += 1;
+                            }
+                        }
                         (false, false) => {}
                     }
                 }
@@ -311,5 +349,7 @@ pub fn accuracy(
         maps_compared: compared,
         bands,
         run,
+        false_hazards_by_class: false_by_class,
+        missed_hazards_by_class: missed_by_class,
     })
 }

@@ -11,16 +11,20 @@ pub const NUM_CLASSES: usize = 14;
 /// Label of a point no camera saw.
 pub const UNLABELLED: u8 = u8::MAX;
 
-/// One occupied voxel: decayed hit weight, decayed sum of hit heights above the voxel floor and
-/// decayed per-class votes, all as of time `t`.
+/// One occupied voxel: decayed hit weight and decayed sum of hit heights above the voxel floor,
+/// as of time `t`. Its decayed per-class votes live in the column's parallel `classes` vector:
+/// the extraction walks every voxel of every column but reads votes only for the surface and
+/// obstacle voxels, and 16-byte voxels keep that walk in cache.
 #[derive(Debug, Clone, Copy)]
 struct Voxel {
     iz: i32,
     t: f32,
     w: f32,
     sum_dz: f32,
-    classes: [f32; NUM_CLASSES],
 }
+
+/// Decayed per-class votes of one voxel (same decay clock as the voxel).
+type ClassVotes = [f32; NUM_CLASSES];
 
 impl Voxel {
     /// Decay factor from the voxel's time to `t`.
@@ -55,11 +59,98 @@ fn exp2_neg(x: f32) -> f32 {
     p * f32::from_bits(((127 - i as i32) as u32) << 23)
 }
 
-/// One map column: its world cell key and its voxels sorted by height.
+/// Voxels a column holds inline before it spills to the heap.
+const INLINE_VOXELS: usize = 4;
+
+/// A column's voxels: the first few inline in the column itself, so walking a row of columns
+/// streams through one array instead of chasing a heap pointer per column (most columns hold
+/// one to three voxels: the ground and what stands on it).
+#[derive(Debug, Clone)]
+struct VoxelVec {
+    len: usize,
+    inline: [Voxel; INLINE_VOXELS],
+    spill: Vec<Voxel>,
+}
+
+impl Default for VoxelVec {
+    fn default() -> Self {
+        Self {
+            len: 0,
+            inline: [Voxel {
+                iz: 0,
+                t: 0.0,
+                w: 0.0,
+                sum_dz: 0.0,
+            }; INLINE_VOXELS],
+            spill: Vec::new(),
+        }
+    }
+}
+
+impl VoxelVec {
+    #[inline]
+    fn as_slice(&self) -> &[Voxel] {
+        if self.spill.is_empty() {
+            &self.inline[..self.len]
+        } else {
+            &self.spill
+        }
+    }
+
+    #[inline]
+    fn as_mut_slice(&mut self) -> &mut [Voxel] {
+        if self.spill.is_empty() {
+            &mut self.inline[..self.len]
+        } else {
+            &mut self.spill
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.as_slice().len()
+    }
+
+    fn insert(&mut self, i: usize, v: Voxel) {
+        if self.spill.is_empty() && self.len < INLINE_VOXELS {
+            self.inline.copy_within(i..self.len, i + 1);
+            self.inline[i] = v;
+            self.len += 1;
+        } else {
+            if self.spill.is_empty() {
+                self.spill.extend_from_slice(&self.inline[..self.len]);
+            }
+            self.spill.insert(i, v);
+        }
+    }
+
+    fn clear(&mut self) {
+        self.len = 0;
+        self.spill.clear();
+    }
+
+    fn truncate(&mut self, n: usize) {
+        if self.spill.is_empty() {
+            self.len = self.len.min(n);
+        } else if n <= INLINE_VOXELS {
+            self.inline[..n].copy_from_slice(&self.spill[..n]);
+            self.len = n;
+            self.spill = Vec::new();
+        } else {
+            self.spill.truncate(n);
+        }
+    }
+
+    fn heap_bytes(&self) -> usize {
+        self.spill.capacity() * std::mem::size_of::<Voxel>()
+    }
+}
+
+/// One map column: its world cell key, its voxels sorted by height and their class votes.
 #[derive(Debug, Clone, Default)]
 struct Column {
     key: Option<(i32, i32)>,
-    voxels: Vec<Voxel>,
+    voxels: VoxelVec,
+    classes: Vec<ClassVotes>,
 }
 
 /// A point ready for integration: world voxel indices, height above the voxel floor and label.
@@ -143,7 +234,9 @@ impl VoxelMap {
             + self
                 .columns
                 .iter()
-                .map(|c| c.voxels.capacity() * std::mem::size_of::<Voxel>())
+                .map(|c| {
+                    c.voxels.heap_bytes() + c.classes.capacity() * std::mem::size_of::<ClassVotes>()
+                })
                 .sum::<usize>()
     }
 
@@ -191,9 +284,10 @@ impl VoxelMap {
                     if col.key != Some((p.ix, p.iy)) {
                         col.key = Some((p.ix, p.iy));
                         col.voxels.clear();
+                        col.classes.clear();
                     }
-                    let i = col.voxels.partition_point(|v| v.iz < p.iz);
-                    if i == col.voxels.len() || col.voxels[i].iz != p.iz {
+                    let i = col.voxels.as_slice().partition_point(|v| v.iz < p.iz);
+                    if i == col.voxels.len() || col.voxels.as_slice()[i].iz != p.iz {
                         col.voxels.insert(
                             i,
                             Voxel {
@@ -201,22 +295,23 @@ impl VoxelMap {
                                 t,
                                 w: 0.0,
                                 sum_dz: 0.0,
-                                classes: [0.0; NUM_CLASSES],
                             },
                         );
+                        col.classes.insert(i, [0.0; NUM_CLASSES]);
                     }
-                    let v = &mut col.voxels[i];
+                    let v = &mut col.voxels.as_mut_slice()[i];
+                    let votes = &mut col.classes[i];
                     let f = v.decay(t, half_life);
                     if f < 1.0 {
                         v.w *= f;
                         v.sum_dz *= f;
-                        v.classes.iter_mut().for_each(|c| *c *= f);
+                        votes.iter_mut().for_each(|c| *c *= f);
                     }
                     v.t = v.t.max(t);
                     v.w += 1.0;
                     v.sum_dz += p.dz;
                     if (p.label as usize) < NUM_CLASSES {
-                        v.classes[p.label as usize] += 1.0;
+                        votes[p.label as usize] += 1.0;
                     }
                 }
             });
@@ -231,11 +326,21 @@ impl VoxelMap {
             if let Some((ix, iy)) = col.key {
                 if (ix - cx).abs() > half || (iy - cy).abs() > half {
                     col.key = None;
-                    col.voxels = Vec::new();
+                    col.voxels = VoxelVec::default();
+                    col.classes = Vec::new();
                     return;
                 }
-                col.voxels
-                    .retain(|v| v.w * v.decay(t, half_life) >= min_weight);
+                let mut kept = 0;
+                for i in 0..col.voxels.len() {
+                    let v = col.voxels.as_slice()[i];
+                    if v.w * v.decay(t, half_life) >= min_weight {
+                        col.voxels.as_mut_slice()[kept] = v;
+                        col.classes[kept] = col.classes[i];
+                        kept += 1;
+                    }
+                }
+                col.voxels.truncate(kept);
+                col.classes.truncate(kept);
             }
         });
     }
@@ -268,7 +373,7 @@ impl VoxelMap {
                 for (c, o) in out.iter_mut().enumerate() {
                     if let Some(col) = column(r, c) {
                         *o = surface(
-                            &col.voxels,
+                            col.voxels.as_slice(),
                             t,
                             half_life,
                             p.occupied_weight,
@@ -296,14 +401,14 @@ impl VoxelMap {
             reliability: vec![0.0; n],
         };
         let (hard_c, soft_c) = (&self.hard, &self.soft);
-        let semantics = |v: &Voxel, unlabelled_hard: f32| -> (f32, f32) {
-            let labelled: f32 = v.classes.iter().sum();
+        let semantics = |v: &Voxel, votes: &ClassVotes, unlabelled_hard: f32| -> (f32, f32) {
+            let labelled: f32 = votes.iter().sum();
             let mut hard = 0.0;
             let mut soft = 0.0;
             if labelled > 0.0 {
                 for k in 0..NUM_CLASSES {
-                    hard += v.classes[k] * hard_c[k];
-                    soft += v.classes[k] * soft_c[k];
+                    hard += votes[k] * hard_c[k];
+                    soft += votes[k] * soft_c[k];
                 }
                 hard /= v.w.max(labelled);
                 soft /= v.w.max(labelled);
@@ -338,13 +443,14 @@ impl VoxelMap {
                     let above = above as usize;
                     // The surface's own class: a bush or a low rock is the ground here;
                     // unlabelled ground is not an obstacle.
-                    let lowest = col
-                        .voxels
+                    let voxels = col.voxels.as_slice();
+                    let lowest = voxels
                         .iter()
-                        .find(|v| v.w * v.decay(t, half_life) >= p.occupied_weight);
-                    let (mut h, mut s) = lowest.map_or((0.0, 0.0), |v| semantics(v, 0.0));
+                        .position(|v| v.w * v.decay(t, half_life) >= p.occupied_weight);
+                    let (mut h, mut s) =
+                        lowest.map_or((0.0, 0.0), |i| semantics(&voxels[i], &col.classes[i], 0.0));
                     let mut n_obs = w0;
-                    for v in &col.voxels[above..] {
+                    for (v, votes) in voxels[above..].iter().zip(&col.classes[above..]) {
                         let w = v.w * v.decay(t, half_life);
                         if w < p.occupied_weight {
                             continue;
@@ -355,7 +461,7 @@ impl VoxelMap {
                         }
                         n_obs += w;
                         if z - z0 > p.obstacle_height_m {
-                            let (vh, vs) = semantics(v, p.unlabelled_hard);
+                            let (vh, vs) = semantics(v, votes, p.unlabelled_hard);
                             h = h.max(vh);
                             s = s.max(vs);
                         }
@@ -410,25 +516,34 @@ fn surface(
 }
 
 /// Separable min filter over a square window of half-width `radius` cells, ignoring NaN (a
-/// window with no known cell gives NaN).
+/// window with no known cell gives NaN). Unknown cells enter as +∞, so the inner loops are plain
+/// branch-free minima the compiler vectorises.
 fn min_filter(data: &[f32], rows: usize, cols: usize, radius: usize) -> Vec<f32> {
-    let fmin = |a: f32, b: f32| if b < a || a.is_nan() { b } else { a };
-    let mut tmp = vec![f32::NAN; rows * cols];
+    let src: Vec<f32> = data
+        .iter()
+        .map(|&v| if v.is_nan() { f32::INFINITY } else { v })
+        .collect();
+    let mut tmp = vec![f32::INFINITY; rows * cols];
     tmp.par_chunks_mut(cols)
-        .zip(data.par_chunks(cols))
+        .zip(src.par_chunks(cols))
         .for_each(|(out, row)| {
             for (c, o) in out.iter_mut().enumerate() {
                 let (lo, hi) = (c.saturating_sub(radius), (c + radius).min(cols - 1));
-                *o = row[lo..=hi].iter().copied().fold(f32::NAN, fmin);
+                *o = row[lo..=hi].iter().copied().fold(f32::INFINITY, f32::min);
             }
         });
-    let mut out = vec![f32::NAN; rows * cols];
+    let mut out = vec![f32::INFINITY; rows * cols];
     out.par_chunks_mut(cols).enumerate().for_each(|(r, o)| {
         let (lo, hi) = (r.saturating_sub(radius), (r + radius).min(rows - 1));
         for rr in lo..=hi {
-            let src = &tmp[rr * cols..(rr + 1) * cols];
-            for c in 0..cols {
-                o[c] = fmin(o[c], src[c]);
+            let line = &tmp[rr * cols..(rr + 1) * cols];
+            for (a, &b) in o.iter_mut().zip(line) {
+                *a = a.min(b);
+            }
+        }
+        for v in o.iter_mut() {
+            if *v == f32::INFINITY {
+                *v = f32::NAN;
             }
         }
     });
@@ -471,6 +586,30 @@ mod tests {
         assert_eq!(exp2_neg(0.0), 1.0);
         assert_eq!(exp2_neg(500.0), 0.0);
         assert_eq!(exp2_neg(f32::INFINITY), 0.0);
+    }
+
+    #[test]
+    fn inline_voxels_spill_and_shrink_back() {
+        let v = |iz: i32| Voxel {
+            iz,
+            t: 0.0,
+            w: 1.0,
+            sum_dz: 0.0,
+        };
+        let mut vv = VoxelVec::default();
+        for iz in [5, 1, 3, 9, 7, 2] {
+            let i = vv.as_slice().partition_point(|x| x.iz < iz);
+            vv.insert(i, v(iz));
+        }
+        let order: Vec<i32> = vv.as_slice().iter().map(|x| x.iz).collect();
+        assert_eq!(order, [1, 2, 3, 5, 7, 9]);
+        assert!(vv.heap_bytes() > 0);
+        vv.truncate(3);
+        assert_eq!(vv.heap_bytes(), 0);
+        let order: Vec<i32> = vv.as_slice().iter().map(|x| x.iz).collect();
+        assert_eq!(order, [1, 2, 3]);
+        vv.clear();
+        assert_eq!(vv.len(), 0);
     }
 
     #[test]
