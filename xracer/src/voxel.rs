@@ -21,6 +21,11 @@ struct Voxel {
     t: f32,
     w: f32,
     sum_dz: f32,
+    /// Decayed Σ of the votes (labelled hits), and of the votes weighted by the class's hard and
+    /// soft obstacle probability: what the risk needs from the votes, kept hot.
+    labelled: f32,
+    hard: f32,
+    soft: f32,
 }
 
 /// Decayed per-class votes of one voxel (same decay clock as the voxel).
@@ -81,6 +86,9 @@ impl Default for VoxelVec {
                 t: 0.0,
                 w: 0.0,
                 sum_dz: 0.0,
+                labelled: 0.0,
+                hard: 0.0,
+                soft: 0.0,
             }; INLINE_VOXELS],
             spill: Vec::new(),
         }
@@ -275,6 +283,7 @@ impl VoxelMap {
             fill[r] += 1;
         }
         let half_life = self.half_life_s;
+        let (hard_c, soft_c) = (&self.hard, &self.soft);
         self.columns
             .par_chunks_mut(n)
             .enumerate()
@@ -295,6 +304,9 @@ impl VoxelMap {
                                 t,
                                 w: 0.0,
                                 sum_dz: 0.0,
+                                labelled: 0.0,
+                                hard: 0.0,
+                                soft: 0.0,
                             },
                         );
                         col.classes.insert(i, [0.0; NUM_CLASSES]);
@@ -305,13 +317,20 @@ impl VoxelMap {
                     if f < 1.0 {
                         v.w *= f;
                         v.sum_dz *= f;
+                        v.labelled *= f;
+                        v.hard *= f;
+                        v.soft *= f;
                         votes.iter_mut().for_each(|c| *c *= f);
                     }
                     v.t = v.t.max(t);
                     v.w += 1.0;
                     v.sum_dz += p.dz;
-                    if (p.label as usize) < NUM_CLASSES {
-                        votes[p.label as usize] += 1.0;
+                    let k = p.label as usize;
+                    if k < NUM_CLASSES {
+                        votes[k] += 1.0;
+                        v.labelled += 1.0;
+                        v.hard += hard_c[k];
+                        v.soft += soft_c[k];
                     }
                 }
             });
@@ -400,18 +419,13 @@ impl VoxelMap {
             count: vec![0.0; n],
             reliability: vec![0.0; n],
         };
-        let (hard_c, soft_c) = (&self.hard, &self.soft);
-        let semantics = |v: &Voxel, votes: &ClassVotes, unlabelled_hard: f32| -> (f32, f32) {
-            let labelled: f32 = votes.iter().sum();
+        let semantics = |v: &Voxel, unlabelled_hard: f32| -> (f32, f32) {
+            let labelled = v.labelled;
             let mut hard = 0.0;
             let mut soft = 0.0;
             if labelled > 0.0 {
-                for k in 0..NUM_CLASSES {
-                    hard += votes[k] * hard_c[k];
-                    soft += votes[k] * soft_c[k];
-                }
-                hard /= v.w.max(labelled);
-                soft /= v.w.max(labelled);
+                hard = v.hard / v.w.max(labelled);
+                soft = v.soft / v.w.max(labelled);
             }
             let unlabelled = ((v.w - labelled) / v.w).clamp(0.0, 1.0);
             (
@@ -447,10 +461,9 @@ impl VoxelMap {
                     let lowest = voxels
                         .iter()
                         .position(|v| v.w * v.decay(t, half_life) >= p.occupied_weight);
-                    let (mut h, mut s) =
-                        lowest.map_or((0.0, 0.0), |i| semantics(&voxels[i], &col.classes[i], 0.0));
+                    let (mut h, mut s) = lowest.map_or((0.0, 0.0), |i| semantics(&voxels[i], 0.0));
                     let mut n_obs = w0;
-                    for (v, votes) in voxels[above..].iter().zip(&col.classes[above..]) {
+                    for v in &voxels[above..] {
                         let w = v.w * v.decay(t, half_life);
                         if w < p.occupied_weight {
                             continue;
@@ -461,7 +474,7 @@ impl VoxelMap {
                         }
                         n_obs += w;
                         if z - z0 > p.obstacle_height_m {
-                            let (vh, vs) = semantics(v, votes, p.unlabelled_hard);
+                            let (vh, vs) = semantics(v, p.unlabelled_hard);
                             h = h.max(vh);
                             s = s.max(vs);
                         }
@@ -595,6 +608,9 @@ mod tests {
             t: 0.0,
             w: 1.0,
             sum_dz: 0.0,
+            labelled: 0.0,
+            hard: 0.0,
+            soft: 0.0,
         };
         let mut vv = VoxelVec::default();
         for iz in [5, 1, 3, 9, 7, 2] {
