@@ -383,8 +383,9 @@ impl VoxelMap {
             (col.key == Some((ix, iy))).then_some(col)
         };
         let height = |v: &Voxel| v.iz as f32 * res + v.sum_dz / v.w;
-        // Pass 1: the surface of every column: (first voxel above it, height, weight).
-        let mut surfaces: Vec<Option<(u32, f32, f32)>> = vec![None; rows * cols];
+        // Pass 1: the surface of every column: (lowest occupied voxel, first voxel above the
+        // surface, height, weight).
+        let mut surfaces: Vec<Option<(u32, u32, f32, f32)>> = vec![None; rows * cols];
         surfaces
             .par_chunks_mut(cols)
             .enumerate()
@@ -399,13 +400,13 @@ impl VoxelMap {
                             res,
                             f32::INFINITY,
                         )
-                        .map(|(above, z, w)| (above as u32, z, w));
+                        .map(|(lowest, above, z, w)| (lowest as u32, above as u32, z, w));
                     }
                 }
             });
         let lowest: Vec<f32> = surfaces
             .iter()
-            .map(|s| s.map_or(f32::NAN, |(_, z, _)| z))
+            .map(|s| s.map_or(f32::NAN, |(_, _, z, _)| z))
             .collect();
         // Pass 2: the ground reference, the lowest surface within the reference radius; voxels
         // more than the canopy clearance above it are overhang (canopy) and ignored.
@@ -448,7 +449,7 @@ impl VoxelMap {
                         continue;
                     }
                     let ceiling = z_ref + p.canopy_clearance_m;
-                    let Some((above, z0, w0)) = surfaces[r * cols + c] else {
+                    let Some((lowest, above, z0, w0)) = surfaces[r * cols + c] else {
                         continue;
                     };
                     if z0 > ceiling {
@@ -458,10 +459,7 @@ impl VoxelMap {
                     // The surface's own class: a bush or a low rock is the ground here;
                     // unlabelled ground is not an obstacle.
                     let voxels = col.voxels.as_slice();
-                    let lowest = voxels
-                        .iter()
-                        .position(|v| v.w * v.decay(t, half_life) >= p.occupied_weight);
-                    let (mut h, mut s) = lowest.map_or((0.0, 0.0), |i| semantics(&voxels[i], 0.0));
+                    let (mut h, mut s) = semantics(&voxels[lowest as usize], 0.0);
                     let mut n_obs = w0;
                     for v in &voxels[above..] {
                         let w = v.w * v.decay(t, half_life);
@@ -497,7 +495,8 @@ impl VoxelMap {
 /// above when that one is occupied too and their mean heights lie within one voxel of each other
 /// (a surface crossing the boundary between two voxels, as sloped or noisy ground does, would
 /// otherwise leave only its lower part in the lowest voxel and bias the height down). Returns the
-/// index of the first voxel above the surface, the surface height and its weight.
+/// index of the lowest occupied voxel, the index of the first voxel above the surface, the
+/// surface height and its weight.
 #[inline]
 fn surface(
     voxels: &[Voxel],
@@ -506,7 +505,7 @@ fn surface(
     occupied: f32,
     res: f32,
     ceiling: f32,
-) -> Option<(usize, f32, f32)> {
+) -> Option<(usize, usize, f32, f32)> {
     let mean = |v: &Voxel| v.iz as f32 * res + v.sum_dz / v.w;
     let (i, v0) = voxels
         .iter()
@@ -522,10 +521,10 @@ fn surface(
         let z1 = mean(v1);
         if v1.iz == v0.iz + 1 && v1.w * f1 >= occupied && z1 - z0 < res {
             let (w0, w1) = (v0.w * f0, v1.w * f1);
-            return Some((i + 2, (z0 * w0 + z1 * w1) / (w0 + w1), w0 + w1));
+            return Some((i, i + 2, (z0 * w0 + z1 * w1) / (w0 + w1), w0 + w1));
         }
     }
-    Some((i + 1, z0, v0.w * f0))
+    Some((i, i + 1, z0, v0.w * f0))
 }
 
 /// Separable min filter over a square window of half-width `radius` cells, ignoring NaN (a
