@@ -2,7 +2,8 @@
 //!
 //! Run with `make bench` (or `cargo bench -p rr-gridmap --bench gridmap`); prints a markdown
 //! table. `RR_BENCH_QUICK=1` runs fewer iterations for a smoke run. Single-threaded: every number
-//! is one core's work.
+//! is one core's work, except the `risk::compute` row on all threads (rayon's global pool), which
+//! is wall-clock time on every core of the machine.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -163,6 +164,37 @@ fn main() {
         }),
         "4 MB message".into(),
     ));
+    let semantic = map.layer("reliability").unwrap_or_default().to_vec();
+    let cfg = gridmap::risk::RiskConfig::default();
+    let risk = || {
+        black_box(gridmap::risk::compute(
+            black_box(&elevation),
+            500,
+            500,
+            0.2,
+            Some(&semantic),
+            None,
+            &cfg,
+        ))
+        .ok();
+    };
+    let one_thread = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap_or_else(|e| panic!("rayon pool: {e}"));
+    rows.push((
+        "risk::compute 500x500, one thread".into(),
+        measure(iters / 2, || one_thread.install(risk)),
+        "every risk layer + CVaR wheel risk".into(),
+    ));
+    rows.push((
+        "risk::compute 500x500, all threads".into(),
+        measure(iters / 2, risk),
+        format!(
+            "{} rayon threads; target < 20 ms on 2 cores",
+            rayon::current_num_threads()
+        ),
+    ));
     let grid = map.to_grid("odom");
     rows.push((
         "foxglove.Grid to GridMap, 500x500x4".into(),
@@ -173,7 +205,7 @@ fn main() {
     ));
 
     println!(
-        "\n### gridmap (single thread{})\n",
+        "\n### gridmap (one thread unless the row says otherwise{})\n",
         if quick { ", quick" } else { "" }
     );
     println!("| benchmark | median ms | p10 ms | p90 ms | iters | notes |");

@@ -161,17 +161,21 @@ fn main() {
             .unwrap_or_else(|e| panic!("{e}"))
             .to_vec();
         let iters = if quick { 2 } else { 10 };
-        let risk_ms = cpu_seconds(|| {
+        // Wall clock: the risk runs on rayon's pool, where the calling thread's CPU time would
+        // only count its waiting.
+        let started = Instant::now();
+        let risk_ms = {
             for _ in 0..iters {
                 black_box(
                     risk::compute(&elev, 500, 500, 0.2, None, None, &RiskConfig::default())
                         .unwrap_or_else(|e| panic!("risk: {e}")),
                 );
             }
-        }) * 1e3
+            started.elapsed().as_secs_f64()
+        } * 1e3
             / iters as f64;
         println!(
-            "| {eco} gridmap::risk 500x500 | {risk_ms:.1} | ms | every risk layer + CVaR wheel risk |"
+            "| {eco} gridmap::risk 500x500 | {risk_ms:.1} | ms | every risk layer + CVaR wheel risk, wall clock on all cores |"
         );
         let mut route = Vec::new();
         let route_ms = cpu_seconds(|| {
