@@ -163,6 +163,24 @@ pub struct InputStats {
     pub other_rejections: u64,
 }
 
+impl InputStats {
+    /// Adds every count of `o`.
+    pub fn add(&mut self, o: &InputStats) {
+        self.clouds += o.clouds;
+        self.geometry_only_clouds += o.geometry_only_clouds;
+        self.points_in += o.points_in;
+        self.invalid_points += o.invalid_points;
+        self.self_points += o.self_points;
+        self.dust_points += o.dust_points;
+        self.outside_points += o.outside_points;
+        self.integrated_points += o.integrated_points;
+        self.labelled_points += o.labelled_points;
+        self.out_of_order += o.out_of_order;
+        self.bad_clouds += o.bad_clouds;
+        self.other_rejections += o.other_rejections;
+    }
+}
+
 /// Where the time of the last update went, milliseconds: the clouds integrated since the
 /// previous map (decoding, filtering, deskewing, labelling, voxel updates) and the map itself.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -680,28 +698,16 @@ impl XRacer {
         let mut st = InputStats::default();
         for (p, s) in chunks {
             points.extend(p);
-            st.points_in += s.points_in;
-            st.invalid_points += s.invalid_points;
-            st.self_points += s.self_points;
-            st.dust_points += s.dust_points;
-            st.outside_points += s.outside_points;
-            st.labelled_points += s.labelled_points;
+            st.add(&s);
         }
         st.integrated_points = points.len() as u64;
+        st.clouds = 1;
         let t = self.clock(cloud.stamp_ns);
         self.pending.points_ms += ms(started);
         let started = Instant::now();
         self.map.integrate(&points, t);
         self.pending.integrate_ms += ms(started);
-        let s = &mut self.stats;
-        s.clouds += 1;
-        s.points_in += st.points_in;
-        s.invalid_points += st.invalid_points;
-        s.self_points += st.self_points;
-        s.dust_points += st.dust_points;
-        s.outside_points += st.outside_points;
-        s.integrated_points += st.integrated_points;
-        s.labelled_points += st.labelled_points;
+        self.stats.add(&st);
         Ok(())
     }
 
