@@ -210,7 +210,9 @@ fn load_truth(drive: &Path) -> Result<Truth, RunError> {
         if &*m.topic == "/truth/map" {
             let msg: pb::MapSet = m.decode()?;
             let map = GridMap::from_map_set(&msg).map_err(XRacerError::from)?;
-            maps.insert(map.timestamp_ns(), map);
+            // Keyed by log time: recordings of rr-sim before 0.1's truth-stamp fix left the
+            // map's own timestamp at 0, and the log time is the capture time either way.
+            maps.insert(m.log_time_ns, map);
         } else {
             let tf: foxglove::FrameTransform = m.decode()?;
             let iso = input::isometry_from_parts(
