@@ -3,6 +3,8 @@
 use gridmap::risk::RiskConfig;
 use nalgebra::Point3;
 
+use sim::scene::SemanticClass;
+
 use crate::XRacerError;
 
 /// An axis-aligned box of the body mask, base frame, metres.
@@ -53,6 +55,18 @@ pub struct XRacerConfig {
     pub reliability_points: f64,
     /// Unknown cells this near observed ones get the nearest observed elevation, metres.
     pub fill_distance_m: f64,
+    /// Estimate the ground beneath vegetation (step 4 of the crate docs).
+    pub ground_under_vegetation: bool,
+    /// Classes whose returns hide the ground (tall grass).
+    pub vegetation_classes: Vec<SemanticClass>,
+    /// A surface is vegetation when at least this share of its labelled hits has such a class.
+    pub vegetation_share: f64,
+    /// Ground under vegetation is bridged from vegetation-free surfaces up to this far, metres.
+    pub vegetation_bridge_m: f64,
+    /// Farther in, the ground is assumed this far below the lowest vegetation return, metres.
+    pub vegetation_depth_m: f64,
+    /// The estimate is smoothed over vegetation with a box mean of this half-width, metres.
+    pub vegetation_smooth_m: f64,
     /// A camera label older or newer than this relative to a sweep is not used, seconds.
     pub max_label_age_s: f64,
     /// Odometry kept for deskewing and image poses, seconds.
@@ -92,6 +106,12 @@ impl XRacerConfig {
             unlabelled_hard: 1.0,
             reliability_points: 3.0,
             fill_distance_m: 0.6,
+            ground_under_vegetation: true,
+            vegetation_classes: vec![SemanticClass::TallGrass],
+            vegetation_share: 0.5,
+            vegetation_bridge_m: 3.0,
+            vegetation_depth_m: 0.5,
+            vegetation_smooth_m: 0.0,
             max_label_age_s: 0.15,
             pose_history_s: 3.0,
             risk: RiskConfig::default(),
@@ -171,6 +191,21 @@ impl XRacerConfig {
                 "min_range_m = {} must be >= 0 and below max_range_m = {}",
                 self.min_range_m, self.max_range_m
             ));
+        }
+        if !(self.vegetation_share > 0.0 && self.vegetation_share <= 1.0) {
+            return bad(format!(
+                "vegetation_share = {}: must lie in (0, 1]",
+                self.vegetation_share
+            ));
+        }
+        for (name, v) in [
+            ("vegetation_bridge_m", self.vegetation_bridge_m),
+            ("vegetation_depth_m", self.vegetation_depth_m),
+            ("vegetation_smooth_m", self.vegetation_smooth_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(format!("{name} = {v}: must be finite and not negative"));
+            }
         }
         self.risk.validate()?;
         Ok(())

@@ -25,7 +25,15 @@
 //! 4. **Elevation**: per column, the mean hit height of the lowest occupied voxel, where voxels
 //!    more than `canopy_clearance_m` (2.5 m) above the ground reference `z_ref` (the lowest such
 //!    surface within `reference_radius_m`) are canopy and ignored, so the vehicle may drive
-//!    underneath. Ground under tall grass comes from the returns that penetrate it.
+//!    underneath. **Ground beneath vegetation** ([`fill::ground_under_vegetation`]): tall grass
+//!    stops nearly every beam in its upper part, so where at least `vegetation_share` of the
+//!    surface voxel's labelled hits carry a `vegetation_classes` label, the elevation is
+//!    re-estimated: bridged linearly from the vegetation-free surfaces around the patch (up to
+//!    `vegetation_bridge_m`, never above the observed surface), and farther inside the patch
+//!    taken as the surface minus `vegetation_depth_m`. Obstacle evidence (step 5) stays
+//!    relative to the observed surface. Per-column surfaces are cached between maps (a column's
+//!    lowest occupied voxel only changes when points land in it or it decays below
+//!    `occupied_weight`), so the extraction walks only the columns that changed.
 //! 5. **Obstacles**: occupied voxels between `obstacle_height_m` above the surface and the canopy
 //!    clearance are obstacle evidence: hard probability `Σ_c p_c·hard(c) + p_unlabelled·u` and
 //!    soft `Σ_c p_c·soft(c)` (per-voxel class fractions `p_c`; `u = unlabelled_hard`, 1 by
@@ -586,7 +594,7 @@ impl XRacer {
             .insert(cloud.frame_id.clone(), cloud.stamp_ns);
         // Cameras usable for labels: calibrated, with extrinsics, an image and a pose for it.
         let max_age = (self.config.max_label_age_s * 1e9) as u64;
-        let cams: Vec<(PinholeCamera, Isometry3<f64>, &LabelImage)> = self
+        let cams: Vec<(PinholeCamera, Rigid, &LabelImage)> = self
             .cameras
             .iter()
             .filter_map(|(name, cam)| {
@@ -596,7 +604,11 @@ impl XRacer {
                 }
                 let base_cam = self.extrinsics.get(name)?;
                 let odom_base = self.poses.at(labels.stamp_ns)?;
-                Some((cam.intrinsics, (odom_base * base_cam).inverse(), labels))
+                Some((
+                    cam.intrinsics,
+                    Rigid::from((odom_base * base_cam).inverse()),
+                    labels,
+                ))
             })
             .collect();
         if cams.is_empty() {
@@ -619,17 +631,18 @@ impl XRacer {
         let filter = &self.filter;
         let poses = &self.poses;
         let stamp = cloud.stamp_ns;
+        let sensor_base = Rigid::from(extrinsic);
         // Chunks in parallel, concatenated in order, so the result does not depend on threads.
         let chunks: Vec<(Vec<MapPoint>, InputStats)> = cloud
             .points
             .par_chunks(4096)
             .map(|chunk| {
                 let mut points = Vec::with_capacity(chunk.len());
-                let mut pose_cache: Option<(u64, Isometry3<f64>)> = None;
+                let mut pose_cache: Option<(u64, Rigid)> = None;
                 let mut st = InputStats::default();
                 for p in chunk {
                     st.points_in += 1;
-                    let base = extrinsic * p.position.cast::<f64>();
+                    let base = sensor_base.apply(&p.position.cast::<f64>());
                     if let Err(d) = filter.check(&p.position, &base, p.intensity) {
                         match d {
                             Dropped::Invalid => st.invalid_points += 1,
@@ -648,12 +661,12 @@ impl XRacer {
                     let pose = match pose_cache {
                         Some((tc, pose)) if tc == t => pose,
                         _ => {
-                            let pose = poses.at(t).unwrap_or(vehicle);
+                            let pose = Rigid::from(poses.at(t).unwrap_or(vehicle));
                             pose_cache = Some((t, pose));
                             pose
                         }
                     };
-                    let w = pose * base;
+                    let w = pose.apply(&base);
                     if w.z < z_lo || w.z > z_hi {
                         st.outside_points += 1;
                         continue;
@@ -667,10 +680,13 @@ impl XRacer {
                     let mut label = UNLABELLED;
                     let mut best = 0.0;
                     for (k, odom_to_cam, img) in &cams {
-                        let pc = odom_to_cam * w;
-                        let v = Vector3::new(pc.x, pc.y, pc.z);
+                        // Most points lie behind most cameras: the depth alone rejects them.
+                        if odom_to_cam.depth(&w) <= 0.05 {
+                            continue;
+                        }
+                        let v = odom_to_cam.apply(&w).coords;
                         if let Some((u, vv)) = k.project(&v) {
-                            let centrality = pc.z / v.norm();
+                            let centrality = v.z / v.norm();
                             if centrality > best
                                 && let Some(l) = img.at(u, vv)
                                 && l != SemanticClass::Sky as u8
@@ -729,6 +745,10 @@ impl XRacer {
             obstacle_height_m: c.obstacle_height_m as f32,
             unlabelled_hard: c.unlabelled_hard as f32,
             reliability_points: c.reliability_points as f32,
+            vegetation_mask: c
+                .vegetation_classes
+                .iter()
+                .fold(0, |m, &k| m | (1u32 << (k as u32).min(31))),
         };
         let started = Instant::now();
         let layers = self.map.extract(ix0, iy0, cells, cells, t, &params);
@@ -748,6 +768,20 @@ impl XRacer {
         let extract_ms = ms(started);
         let started = Instant::now();
         let mut filled = layers.elevation.clone();
+        if c.ground_under_vegetation {
+            fill::ground_under_vegetation(
+                &mut filled,
+                &layers.vegetation,
+                cells,
+                cells,
+                &fill::VegetationGround {
+                    share: c.vegetation_share as f32,
+                    bridge_cells: (c.vegetation_bridge_m / res).round() as usize,
+                    depth_m: c.vegetation_depth_m as f32,
+                    smooth_cells: (c.vegetation_smooth_m / res).round() as usize,
+                },
+            );
+        }
         let fill_cells = (c.fill_distance_m / res).round() as usize;
         fill::fill_gaps(&mut filled, cells, cells, fill_cells);
         let fill_ms = ms(started);
@@ -796,6 +830,37 @@ impl XRacer {
             vehicle: PlanarPose::gravity_aligned(&vehicle),
             sequence: self.sequence,
         })
+    }
+}
+
+/// A rigid transform as a rotation matrix and a translation: applying it to the hundreds of
+/// thousands of points of an update costs half of what the quaternion form does, and the depth
+/// row alone is three multiply-adds.
+#[derive(Debug, Clone, Copy)]
+struct Rigid {
+    r: nalgebra::Matrix3<f64>,
+    t: Vector3<f64>,
+}
+
+impl From<Isometry3<f64>> for Rigid {
+    fn from(iso: Isometry3<f64>) -> Self {
+        Self {
+            r: *iso.rotation.to_rotation_matrix().matrix(),
+            t: iso.translation.vector,
+        }
+    }
+}
+
+impl Rigid {
+    #[inline]
+    fn apply(&self, p: &Point3<f64>) -> Point3<f64> {
+        Point3::from(self.r * p.coords + self.t)
+    }
+
+    /// The transformed point's z.
+    #[inline]
+    fn depth(&self, p: &Point3<f64>) -> f64 {
+        self.r[(2, 0)] * p.x + self.r[(2, 1)] * p.y + self.r[(2, 2)] * p.z + self.t.z
     }
 }
 

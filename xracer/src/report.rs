@@ -110,6 +110,39 @@ pub struct AccuracyReport {
     pub false_hazards_by_class: BTreeMap<String, u64>,
     /// Within 15 m: missed truth hazards by the truth class of the cell.
     pub missed_hazards_by_class: BTreeMap<String, u64>,
+    /// Within 15 m: elevation errors by the truth class of the cell.
+    pub elevation_by_class: BTreeMap<String, ElevationError>,
+}
+
+/// Sums of elevation errors (X-Racer − truth) over a set of cells.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ElevationError {
+    /// Cells compared.
+    pub cells: u64,
+    /// Σ |error|, metres.
+    pub abs_sum: f64,
+    /// Σ error, metres (positive: X-Racer above the true ground).
+    pub sum: f64,
+}
+
+impl ElevationError {
+    /// Mean absolute error, metres (NaN without cells).
+    pub fn mae(&self) -> f64 {
+        if self.cells == 0 {
+            f64::NAN
+        } else {
+            self.abs_sum / self.cells as f64
+        }
+    }
+
+    /// Mean signed error, metres (NaN without cells).
+    pub fn bias(&self) -> f64 {
+        if self.cells == 0 {
+            f64::NAN
+        } else {
+            self.sum / self.cells as f64
+        }
+    }
 }
 
 impl AccuracyReport {
@@ -181,6 +214,22 @@ impl AccuracyReport {
             list(&self.false_hazards_by_class),
             list(&self.missed_hazards_by_class)
         ));
+        let near = self.within(15.0);
+        let mut classes: Vec<_> = self.elevation_by_class.iter().collect();
+        classes.sort_by(|a, b| b.1.abs_sum.total_cmp(&a.1.abs_sum));
+        out.push_str(
+            "\nWithin 15 m, elevation error by true class (share of the MAE; bias > 0: above the true ground):\n\n\
+             | class | cells | MAE (m) | bias (m) | share of MAE |\n|---|---:|---:|---:|---:|\n",
+        );
+        for (name, e) in classes {
+            out.push_str(&format!(
+                "| {name} | {} | {} | {} | {} |\n",
+                e.cells,
+                fmt(e.mae(), 3),
+                fmt(e.bias(), 3),
+                fmt(e.abs_sum / near.elevation_abs_sum.max(1e-12), 2)
+            ));
+        }
         out
     }
 }
@@ -249,6 +298,7 @@ pub fn accuracy(
     let mut compared = 0u64;
     let mut false_by_class: BTreeMap<String, u64> = BTreeMap::new();
     let mut missed_by_class: BTreeMap<String, u64> = BTreeMap::new();
+    let mut elevation_by_class: BTreeMap<String, ElevationError> = BTreeMap::new();
     let run = run_over(
         drive,
         config,
@@ -304,10 +354,23 @@ pub fn accuracy(
                     }
                     let b = &mut bands[band];
                     b.cells += 1;
+                    let near = (band as f64 + 1.0) * BAND_M <= 15.0;
+                    let class_name = || {
+                        sim::scene::SemanticClass::from_label(t_class[tk] as u8)
+                            .map_or("unknown", |c| c.name())
+                            .to_string()
+                    };
                     let te = t_elev[tk];
                     if !z.is_nan() && !te.is_nan() {
+                        let err = pw.z - (f64::from(te) + z0);
                         b.elevation_cells += 1;
-                        b.elevation_abs_sum += (pw.z - (f64::from(te) + z0)).abs();
+                        b.elevation_abs_sum += err.abs();
+                        if near {
+                            let e = elevation_by_class.entry(class_name()).or_default();
+                            e.cells += 1;
+                            e.abs_sum += err.abs();
+                            e.sum += err;
+                        }
                     }
                     let (x, t) = (trav[k], t_risk[tk]);
                     if !x.is_nan() && !t.is_nan() {
@@ -316,12 +379,6 @@ pub fn accuracy(
                     }
                     let truth_hazard = !t.is_nan() && t >= fatal;
                     let xr_hazard = !x.is_nan() && x >= fatal;
-                    let near = (band as f64 + 1.0) * BAND_M <= 15.0;
-                    let class_name = || {
-                        sim::scene::SemanticClass::from_label(t_class[tk] as u8)
-                            .map_or("unknown", |c| c.name())
-                            .to_string()
-                    };
                     match (truth_hazard, xr_hazard) {
                         (true, true) => b.true_positives += 1,
                         (false, true) => {
@@ -353,5 +410,6 @@ pub fn accuracy(
         run,
         false_hazards_by_class: false_by_class,
         missed_hazards_by_class: missed_by_class,
+        elevation_by_class,
     })
 }

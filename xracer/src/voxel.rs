@@ -35,12 +35,36 @@ impl Voxel {
     /// Decay factor from the voxel's time to `t`.
     #[inline]
     fn decay(&self, t: f32, half_life: f32) -> f32 {
-        if t <= self.t {
-            1.0
-        } else {
-            exp2_neg((t - self.t) / half_life)
-        }
+        decay_factor(t, self.t, half_life)
     }
+}
+
+/// Decay factor from a voxel's time `vt` to `t`.
+#[inline]
+fn decay_factor(t: f32, vt: f32, half_life: f32) -> f32 {
+    if t <= vt {
+        1.0
+    } else {
+        exp2_neg((t - vt) / half_life)
+    }
+}
+
+/// Hard and soft obstacle evidence of a voxel from its class votes; unlabelled hits count as
+/// `unlabelled_hard` hard evidence.
+#[inline]
+fn semantics(v: &Voxel, unlabelled_hard: f32) -> (f32, f32) {
+    let labelled = v.labelled;
+    let mut hard = 0.0;
+    let mut soft = 0.0;
+    if labelled > 0.0 {
+        hard = v.hard / v.w.max(labelled);
+        soft = v.soft / v.w.max(labelled);
+    }
+    let unlabelled = ((v.w - labelled) / v.w).clamp(0.0, 1.0);
+    (
+        (hard + unlabelled * unlabelled_hard).min(1.0),
+        soft.min(1.0),
+    )
 }
 
 /// `2^(−x)` for `x ≥ 0` to a relative error below 2e-5: the integer part goes into the exponent
@@ -180,6 +204,8 @@ pub(crate) struct ExtractParams {
     pub(crate) obstacle_height_m: f32,
     pub(crate) unlabelled_hard: f32,
     pub(crate) reliability_points: f32,
+    /// Bit `c` set: class `c` is vegetation that hides the ground.
+    pub(crate) vegetation_mask: u32,
 }
 
 /// What the extraction gives per output cell (row-major, NaN = unknown for elevation).
@@ -190,6 +216,8 @@ pub(crate) struct ColumnLayers {
     pub(crate) soft: Vec<f32>,
     pub(crate) count: Vec<f32>,
     pub(crate) reliability: Vec<f32>,
+    /// Share of the surface voxel's labelled hits with a vegetation class (0 where unknown).
+    pub(crate) vegetation: Vec<f32>,
 }
 
 /// The rolling voxel map: a square ring buffer of columns addressed by world cell modulo its
@@ -200,6 +228,8 @@ pub struct VoxelMap {
     resolution: f64,
     side: usize,
     columns: Vec<Column>,
+    /// Per ring slot, what the extraction needs of the column's surface (see [`SurfaceCache`]).
+    surfaces: Vec<SurfaceCache>,
     half_life_s: f32,
     hard: [f32; NUM_CLASSES],
     soft: [f32; NUM_CLASSES],
@@ -220,6 +250,7 @@ impl VoxelMap {
             resolution,
             side,
             columns: vec![Column::default(); side * side],
+            surfaces: vec![SurfaceCache::STALE; side * side],
             half_life_s: half_life_s.max(1e-3) as f32,
             hard,
             soft,
@@ -246,11 +277,6 @@ impl VoxelMap {
                     c.voxels.heap_bytes() + c.classes.capacity() * std::mem::size_of::<ClassVotes>()
                 })
                 .sum::<usize>()
-    }
-
-    fn slot(&self, ix: i32, iy: i32) -> usize {
-        let n = self.side as i32;
-        (iy.rem_euclid(n) * n + ix.rem_euclid(n)) as usize
     }
 
     /// Adds points (all inside the current window) at time `t` seconds; columns are updated in
@@ -286,10 +312,13 @@ impl VoxelMap {
         let (hard_c, soft_c) = (&self.hard, &self.soft);
         self.columns
             .par_chunks_mut(n)
+            .zip(self.surfaces.par_chunks_mut(n))
             .enumerate()
-            .for_each(|(r, row)| {
+            .for_each(|(r, (row, cached))| {
                 for p in &sorted[starts[r]..starts[r + 1]] {
-                    let col = &mut row[p.ix.rem_euclid(n as i32) as usize];
+                    let slot = p.ix.rem_euclid(n as i32) as usize;
+                    cached[slot].state = CacheState::Stale;
+                    let col = &mut row[slot];
                     if col.key != Some((p.ix, p.iy)) {
                         col.key = Some((p.ix, p.iy));
                         col.voxels.clear();
@@ -341,33 +370,40 @@ impl VoxelMap {
     pub(crate) fn prune(&mut self, t: f32, min_weight: f32, cx: i32, cy: i32) {
         let half_life = self.half_life_s;
         let half = (self.side / 2) as i32;
-        self.columns.par_iter_mut().for_each(|col| {
-            if let Some((ix, iy)) = col.key {
-                if (ix - cx).abs() > half || (iy - cy).abs() > half {
-                    col.key = None;
-                    col.voxels = VoxelVec::default();
-                    col.classes = Vec::new();
-                    return;
-                }
-                let mut kept = 0;
-                for i in 0..col.voxels.len() {
-                    let v = col.voxels.as_slice()[i];
-                    if v.w * v.decay(t, half_life) >= min_weight {
-                        col.voxels.as_mut_slice()[kept] = v;
-                        col.classes[kept] = col.classes[i];
-                        kept += 1;
+        self.columns
+            .par_iter_mut()
+            .zip(self.surfaces.par_iter_mut())
+            .for_each(|(col, cached)| {
+                if let Some((ix, iy)) = col.key {
+                    if (ix - cx).abs() > half || (iy - cy).abs() > half {
+                        cached.state = CacheState::Stale;
+                        col.key = None;
+                        col.voxels = VoxelVec::default();
+                        col.classes = Vec::new();
+                        return;
                     }
+                    let mut kept = 0;
+                    for i in 0..col.voxels.len() {
+                        let v = col.voxels.as_slice()[i];
+                        if v.w * v.decay(t, half_life) >= min_weight {
+                            col.voxels.as_mut_slice()[kept] = v;
+                            col.classes[kept] = col.classes[i];
+                            kept += 1;
+                        }
+                    }
+                    if kept != col.voxels.len() {
+                        cached.state = CacheState::Stale;
+                    }
+                    col.voxels.truncate(kept);
+                    col.classes.truncate(kept);
                 }
-                col.voxels.truncate(kept);
-                col.classes.truncate(kept);
-            }
-        });
+            });
     }
 
     /// Extracts the layers of the `rows x cols` output window whose cell `(0, 0)` is world cell
-    /// `(ix0, iy0)`, at time `t`.
+    /// `(ix0, iy0)`, at time `t` (`rows` and `cols` at most the ring's side).
     pub(crate) fn extract(
-        &self,
+        &mut self,
         ix0: i32,
         iy0: i32,
         rows: usize,
@@ -377,37 +413,52 @@ impl VoxelMap {
     ) -> ColumnLayers {
         let res = self.resolution as f32;
         let half_life = self.half_life_s;
+        let n = self.side;
+        let columns = &self.columns;
+        let slot = |ix: i32, iy: i32| -> usize {
+            let m = n as i32;
+            (iy.rem_euclid(m) * m + ix.rem_euclid(m)) as usize
+        };
         let column = |r: usize, c: usize| -> Option<&Column> {
             let (ix, iy) = (ix0 + c as i32, iy0 + r as i32);
-            let col = &self.columns[self.slot(ix, iy)];
+            let col = &columns[slot(ix, iy)];
             (col.key == Some((ix, iy))).then_some(col)
         };
         let height = |v: &Voxel| v.iz as f32 * res + v.sum_dz / v.w;
-        // Pass 1: the surface of every column: (lowest occupied voxel, first voxel above the
-        // surface, height, weight).
-        let mut surfaces: Vec<Option<(u32, u32, f32, f32)>> = vec![None; rows * cols];
+        // Pass 1: the surface of every column and its own class (a bush or a low rock is the
+        // ground here; unlabelled ground is not an obstacle), and whether anything lies above
+        // it. The column array is tens of MB at the paper's grid and walking it was most of the
+        // extraction, so each ring slot caches what its surface depends on; a cached surface
+        // holds until points land in the column, pruning changes it, or its lowest voxel decays
+        // below the occupancy weight. Pass 3 walks only the columns with voxels above.
+        let mut ring_rows: Vec<Option<&mut [SurfaceCache]>> =
+            self.surfaces.chunks_mut(n).map(Some).collect();
+        let cache_rows: Vec<&mut [SurfaceCache]> = (0..rows.min(n))
+            .filter_map(|r| ring_rows[(iy0 + r as i32).rem_euclid(n as i32) as usize].take())
+            .collect();
+        let mut surfaces: Vec<Surface> = vec![Surface::NONE; rows * cols];
+        let mut lowest = vec![f32::NAN; rows * cols];
         surfaces
             .par_chunks_mut(cols)
+            .zip(lowest.par_chunks_mut(cols))
+            .zip(cache_rows.into_par_iter())
             .enumerate()
-            .for_each(|(r, out)| {
-                for (c, o) in out.iter_mut().enumerate() {
-                    if let Some(col) = column(r, c) {
-                        *o = surface(
-                            col.voxels.as_slice(),
-                            t,
-                            half_life,
-                            p.occupied_weight,
-                            res,
-                            f32::INFINITY,
-                        )
-                        .map(|(lowest, above, z, w)| (lowest as u32, above as u32, z, w));
+            .for_each(|(r, ((out, low), cached))| {
+                let iy = iy0 + r as i32;
+                for (c, (o, l)) in out.iter_mut().zip(low.iter_mut()).enumerate() {
+                    let ix = ix0 + c as i32;
+                    let entry = &mut cached[ix.rem_euclid(n as i32) as usize];
+                    let mut s = entry.evaluate((ix, iy), t, half_life, p.occupied_weight);
+                    if s.is_none() {
+                        *entry = SurfaceCache::of(column(r, c), (ix, iy), t, half_life, p, res);
+                        s = entry.evaluate((ix, iy), t, half_life, p.occupied_weight);
+                    }
+                    if let Some(Some(s)) = s {
+                        *o = s;
+                        *l = s.z;
                     }
                 }
             });
-        let lowest: Vec<f32> = surfaces
-            .iter()
-            .map(|s| s.map_or(f32::NAN, |(_, _, z, _)| z))
-            .collect();
         // Pass 2: the ground reference, the lowest surface within the reference radius; voxels
         // more than the canopy clearance above it are overhang (canopy) and ignored.
         let reference = min_filter(&lowest, rows, cols, p.reference_radius_cells);
@@ -419,20 +470,7 @@ impl VoxelMap {
             soft: vec![0.0; n],
             count: vec![0.0; n],
             reliability: vec![0.0; n],
-        };
-        let semantics = |v: &Voxel, unlabelled_hard: f32| -> (f32, f32) {
-            let labelled = v.labelled;
-            let mut hard = 0.0;
-            let mut soft = 0.0;
-            if labelled > 0.0 {
-                hard = v.hard / v.w.max(labelled);
-                soft = v.soft / v.w.max(labelled);
-            }
-            let unlabelled = ((v.w - labelled) / v.w).clamp(0.0, 1.0);
-            (
-                (hard + unlabelled * unlabelled_hard).min(1.0),
-                soft.min(1.0),
-            )
+            vegetation: vec![0.0; n],
         };
         out.elevation
             .par_chunks_mut(cols)
@@ -440,55 +478,219 @@ impl VoxelMap {
             .zip(out.soft.par_chunks_mut(cols))
             .zip(out.count.par_chunks_mut(cols))
             .zip(out.reliability.par_chunks_mut(cols))
+            .zip(out.vegetation.par_chunks_mut(cols))
             .enumerate()
-            .for_each(|(r, ((((elev, hard), soft), count), rel))| {
+            .for_each(|(r, (((((elev, hard), soft), count), rel), veg))| {
                 for c in 0..cols {
-                    let Some(col) = column(r, c) else { continue };
-                    let z_ref = reference[r * cols + c];
-                    if z_ref.is_nan() {
-                        continue;
-                    }
+                    let k = r * cols + c;
+                    let s = surfaces[k];
+                    let z_ref = reference[k];
                     let ceiling = z_ref + p.canopy_clearance_m;
-                    let Some((lowest, above, z0, w0)) = surfaces[r * cols + c] else {
-                        continue;
-                    };
-                    if z0 > ceiling {
+                    if s.z.is_nan() || z_ref.is_nan() || s.z > ceiling {
                         continue;
                     }
-                    let above = above as usize;
-                    // The surface's own class: a bush or a low rock is the ground here;
-                    // unlabelled ground is not an obstacle.
-                    let voxels = col.voxels.as_slice();
-                    let (mut h, mut s) = semantics(&voxels[lowest as usize], 0.0);
-                    let mut n_obs = w0;
-                    for v in &voxels[above..] {
-                        let w = v.w * v.decay(t, half_life);
-                        if w < p.occupied_weight {
-                            continue;
-                        }
-                        let z = height(v);
-                        if z > ceiling {
-                            break;
-                        }
-                        n_obs += w;
-                        if z - z0 > p.obstacle_height_m {
-                            let (vh, vs) = semantics(v, p.unlabelled_hard);
-                            h = h.max(vh);
-                            s = s.max(vs);
+                    let (mut h, mut sf) = (s.hard, s.soft);
+                    let mut n_obs = s.w;
+                    if s.above > 0 {
+                        if let Some(col) = column(r, c) {
+                            for v in &col.voxels.as_slice()[s.above as usize..] {
+                                let w = v.w * v.decay(t, half_life);
+                                if w < p.occupied_weight {
+                                    continue;
+                                }
+                                let z = height(v);
+                                if z > ceiling {
+                                    break;
+                                }
+                                n_obs += w;
+                                if z - s.z > p.obstacle_height_m {
+                                    let (vh, vs) = semantics(v, p.unlabelled_hard);
+                                    h = h.max(vh);
+                                    sf = sf.max(vs);
+                                }
+                            }
                         }
                     }
-                    let surface = Some(z0);
-                    if let Some(z) = surface {
-                        elev[c] = z;
-                        hard[c] = h;
-                        soft[c] = s;
-                        count[c] = n_obs;
-                        rel[c] = 1.0 - (-n_obs / p.reliability_points.max(1e-3)).exp();
-                    }
+                    elev[c] = s.z;
+                    veg[c] = s.veg;
+                    hard[c] = h;
+                    soft[c] = sf;
+                    count[c] = n_obs;
+                    rel[c] = 1.0 - (-n_obs / p.reliability_points.max(1e-3)).exp();
                 }
             });
         out
     }
+}
+
+/// Whether a [`SurfaceCache`] entry can be used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum CacheState {
+    /// Must be recomputed from the column.
+    Stale,
+    /// The column has no occupied voxel (and gets none until points land in it).
+    Empty,
+    /// The fields describe the column's lowest occupied voxel.
+    Surface,
+}
+
+/// What a column's surface depends on, kept between maps: occupied weights only decay between
+/// integrations, so the lowest occupied voxel stays the lowest until it decays below the
+/// occupancy weight, and the surface's height and class are ratios of decayed sums that decay
+/// cannot change. Evaluating an entry repeats [`surface`]'s arithmetic on the cached values,
+/// so the result is the same to the bit.
+#[derive(Debug, Clone, Copy)]
+struct SurfaceCache {
+    key: (i32, i32),
+    state: CacheState,
+    /// Index of the lowest occupied voxel, and the column's voxel count.
+    lowest: u32,
+    len: u32,
+    /// Whether the voxel above may merge into the surface (adjacent, mean within a voxel).
+    mergeable: bool,
+    /// Mean heights, raw weights and times of the lowest voxel and the one above.
+    z0: f32,
+    a0: f32,
+    t0: f32,
+    z1: f32,
+    a1: f32,
+    t1: f32,
+    /// Hard and soft evidence of the lowest voxel's own class, and its vegetation share.
+    hard: f32,
+    soft: f32,
+    veg: f32,
+}
+
+impl SurfaceCache {
+    const STALE: SurfaceCache = SurfaceCache {
+        key: (0, 0),
+        state: CacheState::Stale,
+        lowest: 0,
+        len: 0,
+        mergeable: false,
+        z0: 0.0,
+        a0: 0.0,
+        t0: 0.0,
+        z1: 0.0,
+        a1: 0.0,
+        t1: 0.0,
+        hard: 0.0,
+        soft: 0.0,
+        veg: 0.0,
+    };
+
+    /// The entry for cell `key` whose column is `col` (None: the slot holds another cell).
+    fn of(
+        col: Option<&Column>,
+        key: (i32, i32),
+        t: f32,
+        half_life: f32,
+        p: &ExtractParams,
+        res: f32,
+    ) -> Self {
+        let mut e = SurfaceCache {
+            key,
+            state: CacheState::Empty,
+            ..Self::STALE
+        };
+        let Some(col) = col else { return e };
+        let voxels = col.voxels.as_slice();
+        let mean = |v: &Voxel| v.iz as f32 * res + v.sum_dz / v.w;
+        let Some((i, v0)) = voxels
+            .iter()
+            .enumerate()
+            .find(|(_, v)| v.w * v.decay(t, half_life) >= p.occupied_weight)
+        else {
+            return e;
+        };
+        (e.hard, e.soft) = semantics(v0, 0.0);
+        if v0.labelled > 0.0 {
+            let votes = &col.classes[i];
+            let veg: f32 = (0..NUM_CLASSES)
+                .filter(|&k| p.vegetation_mask & (1 << k) != 0)
+                .map(|k| votes[k])
+                .sum();
+            e.veg = (veg / v0.labelled).min(1.0);
+        }
+        e.state = CacheState::Surface;
+        e.lowest = i as u32;
+        e.len = voxels.len() as u32;
+        (e.z0, e.a0, e.t0) = (mean(v0), v0.w, v0.t);
+        if let Some(v1) = voxels.get(i + 1) {
+            let z1 = mean(v1);
+            if v1.iz == v0.iz + 1 && z1 - e.z0 < res {
+                e.mergeable = true;
+                (e.z1, e.a1, e.t1) = (z1, v1.w, v1.t);
+            }
+        }
+        e
+    }
+
+    /// The surface of cell `key` at time `t`: `None` when the entry cannot say (stale, another
+    /// cell, or its lowest voxel no longer occupied), `Some(None)` for a column without one.
+    #[inline]
+    fn evaluate(
+        &self,
+        key: (i32, i32),
+        t: f32,
+        half_life: f32,
+        occupied: f32,
+    ) -> Option<Option<Surface>> {
+        if self.key != key {
+            return None;
+        }
+        match self.state {
+            CacheState::Stale => None,
+            CacheState::Empty => Some(None),
+            CacheState::Surface => {
+                let w0 = self.a0 * decay_factor(t, self.t0, half_life);
+                if w0 < occupied {
+                    return None;
+                }
+                let mut above = self.lowest + 1;
+                let (mut z, mut w) = (self.z0, w0);
+                if self.mergeable {
+                    let w1 = self.a1 * decay_factor(t, self.t1, half_life);
+                    if w1 >= occupied {
+                        above += 1;
+                        (z, w) = ((self.z0 * w0 + self.z1 * w1) / (w0 + w1), w0 + w1);
+                    }
+                }
+                Some(Some(Surface {
+                    above: if above < self.len { above } else { 0 },
+                    z,
+                    w,
+                    hard: self.hard,
+                    soft: self.soft,
+                    veg: self.veg,
+                }))
+            }
+        }
+    }
+}
+
+/// What pass 1 of the extraction keeps per output cell: the index of the first voxel above the
+/// surface (0 when there is none), the surface height (NaN: no surface), its weight and the
+/// hard and soft obstacle evidence of its own class.
+#[derive(Debug, Clone, Copy)]
+struct Surface {
+    above: u32,
+    z: f32,
+    w: f32,
+    hard: f32,
+    soft: f32,
+    veg: f32,
+}
+
+impl Surface {
+    const NONE: Surface = Surface {
+        above: 0,
+        z: f32::NAN,
+        w: 0.0,
+        hard: 0.0,
+        soft: 0.0,
+        veg: 0.0,
+    };
 }
 
 /// The surface of a column at time `t`: its lowest occupied voxel, merged with the voxel right
@@ -496,8 +698,9 @@ impl VoxelMap {
 /// (a surface crossing the boundary between two voxels, as sloped or noisy ground does, would
 /// otherwise leave only its lower part in the lowest voxel and bias the height down). Returns the
 /// index of the lowest occupied voxel, the index of the first voxel above the surface, the
-/// surface height and its weight.
-#[inline]
+/// surface height and its weight. This is the definition; the extraction evaluates it through
+/// [`SurfaceCache`], and a test holds the two equal.
+#[cfg(test)]
 fn surface(
     voxels: &[Voxel],
     t: f32,
@@ -574,6 +777,7 @@ mod tests {
             obstacle_height_m: 0.4,
             unlabelled_hard: 1.0,
             reliability_points: 3.0,
+            vegetation_mask: 1 << SemanticClass::TallGrass as u32,
         }
     }
 
@@ -586,6 +790,60 @@ mod tests {
             dz: z - iz as f32 * 0.2,
             label,
         }
+    }
+
+    #[test]
+    fn cached_surfaces_match_the_definition_bit_for_bit() {
+        let mut rng = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            rng
+        };
+        let side = 12;
+        // A short half-life, so lowest voxels decay below the occupancy weight between maps.
+        let mut m = VoxelMap::new(0.2, side, 0.3);
+        let p = params();
+        let (mut checked, mut merged) = (0, 0);
+        for step in 0..60 {
+            let t = step as f32 * 0.1;
+            let k = (next() % 40) as usize;
+            let points: Vec<MapPoint> = (0..k)
+                .map(|_| {
+                    let (ix, iy) = ((next() % 10) as i32, (next() % 10) as i32);
+                    let z = (next() % 1000) as f32 * 1e-3;
+                    pt(ix, iy, z, (next() % 15) as u8)
+                })
+                .collect();
+            m.integrate(&points, t);
+            if step % 7 == 6 {
+                m.prune(t, 0.2, 5, 5);
+            }
+            let out = m.extract(0, 0, 10, 10, t, &p);
+            for r in 0..10 {
+                for c in 0..10 {
+                    let col = &m.columns[r * side + c];
+                    let want = (col.key == Some((c as i32, r as i32)))
+                        .then(|| surface(col.voxels.as_slice(), t, 0.3, 0.5, 0.2, f32::INFINITY))
+                        .flatten();
+                    let got = out.elevation[r * 10 + c];
+                    match want {
+                        // All heights lie within the canopy clearance, so every surface shows.
+                        Some((lowest, above, z, _)) => {
+                            assert_eq!(got.to_bits(), z.to_bits(), "step {step} ({r}, {c})");
+                            merged += usize::from(above == lowest + 2);
+                            checked += 1;
+                        }
+                        None => assert!(got.is_nan(), "step {step} ({r}, {c}): {got}"),
+                    }
+                }
+            }
+        }
+        assert!(
+            checked > 1000 && merged > 50,
+            "{checked} surfaces, {merged} merged"
+        );
     }
 
     #[test]
