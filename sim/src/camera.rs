@@ -648,10 +648,7 @@ fn shade_pixel<S: Scene + ?Sized>(
                 origin,
                 dir: nalgebra::Unit::new_unchecked(light.sun),
             };
-            if scene
-                .cast(&shadow, 1e-4, config.shadow_distance_m)
-                .is_some()
-            {
+            if scene.occluded(&shadow, 1e-4, config.shadow_distance_m) {
                 sun_vis = 0.0;
             }
         }

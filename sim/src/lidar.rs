@@ -10,6 +10,8 @@
 //!
 //! Ring numbers follow the ROS Velodyne driver: ring 0 is the lowest beam.
 
+use std::sync::{Arc, Mutex, PoisonError};
+
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 use rr_proto::foxglove;
@@ -545,27 +547,48 @@ pub fn decode_point_cloud(cloud: &foxglove::PointCloud) -> Result<Vec<DecodedPoi
         .collect())
 }
 
-/// Optical depth of dust along a base-frame ray up to `t_end`, and the crossed segments
-/// (start, end, extinction).
-fn dust_along(
-    regions: &[(BodyBox, f64)],
-    o: &Point3<f64>,
-    d: &Vector3<f64>,
+/// The crossed dust segments (start, end, extinction) along a base-frame ray up to `t_end`, in
+/// region order.
+fn dust_segments<'a>(
+    regions: &'a [(BodyBox, f64)],
+    o: &'a Point3<f64>,
+    d: &'a Vector3<f64>,
     t_end: f64,
-) -> (f64, Vec<(f64, f64, f64)>) {
-    let mut total = 0.0;
-    let mut segments = Vec::new();
-    for (b, density) in regions {
-        if let Some((t0, t1, _)) = b.slab(o, d) {
-            let (a, e) = (t0.max(0.0), t1.min(t_end));
-            if e > a {
-                total += density * (e - a);
-                segments.push((a, e, *density));
-            }
-        }
-    }
-    (total, segments)
+) -> impl Iterator<Item = (f64, f64, f64)> + 'a {
+    regions.iter().filter_map(move |(b, density)| {
+        let (t0, t1, _) = b.slab(o, d)?;
+        let (a, e) = (t0.max(0.0), t1.min(t_end));
+        (e > a).then_some((a, e, *density))
+    })
 }
+
+/// Optical depth of dust along a base-frame ray up to `t_end` (no allocation: every beam asks,
+/// few get a dust return and walk the segments again).
+fn dust_along(regions: &[(BodyBox, f64)], o: &Point3<f64>, d: &Vector3<f64>, t_end: f64) -> f64 {
+    let mut total = 0.0;
+    for (a, e, density) in dust_segments(regions, o, d, t_end) {
+        total += density * (e - a);
+    }
+    total
+}
+
+/// Per-beam constants of one LiDAR, the same every sweep: LiDAR-frame direction, time since
+/// the sweep start and base-frame direction, indexed `column * lasers + laser`.
+struct BeamTable {
+    d_lidar: Vec<Vector3<f64>>,
+    t: Vec<f64>,
+    d_base: Vec<Vector3<f64>>,
+}
+
+/// Beam tables of recently scanned LiDARs, keyed by model and mounting: recomputing the four
+/// trigonometric calls and the rotation per beam every sweep cost about a tenth of a sweep.
+type BeamCache = Vec<(LidarModel, Isometry3<f64>, Arc<BeamTable>)>;
+
+/// Process-wide [`BeamCache`]; a handful of entries (one rig has three LiDARs).
+static BEAM_TABLES: Mutex<BeamCache> = Mutex::new(Vec::new());
+
+/// Most entries of [`BEAM_TABLES`].
+const BEAM_CACHE_ENTRIES: usize = 8;
 
 impl Lidar {
     /// A LiDAR at `position` (base frame), level, with its x axis at heading `yaw_deg`.
@@ -601,6 +624,40 @@ impl Lidar {
         )
     }
 
+    /// The beam table of this LiDAR, from the cache or computed with [`Self::beam`].
+    fn beam_table(&self) -> Arc<BeamTable> {
+        let hit = |cache: &BeamCache| {
+            cache
+                .iter()
+                .find(|(m, e, _)| *m == self.model && *e == self.extrinsics)
+                .map(|(_, _, t)| t.clone())
+        };
+        if let Some(t) = hit(&BEAM_TABLES.lock().unwrap_or_else(PoisonError::into_inner)) {
+            return t;
+        }
+        let (columns, lasers) = (self.model.columns(), self.model.elevation_deg.len());
+        let mut table = BeamTable {
+            d_lidar: Vec::with_capacity(columns * lasers),
+            t: Vec::with_capacity(columns * lasers),
+            d_base: Vec::with_capacity(columns * lasers),
+        };
+        for c in 0..columns {
+            for laser in 0..lasers {
+                let (d, t) = self.beam(c, laser);
+                table.d_lidar.push(d);
+                table.t.push(t);
+                table.d_base.push(self.extrinsics.rotation * d);
+            }
+        }
+        let table = Arc::new(table);
+        let mut cache = BEAM_TABLES.lock().unwrap_or_else(PoisonError::into_inner);
+        if cache.len() >= BEAM_CACHE_ENTRIES {
+            cache.remove(0);
+        }
+        cache.push((self.model.clone(), self.extrinsics, table.clone()));
+        table
+    }
+
     /// Scans one sweep. `vehicle_pose_at(t)` gives the base pose in the world at time `t`
     /// (seconds, the caller's clock); it is called once per firing (all lasers of a firing share
     /// the pose: they fire within 37 µs) plus twice for the speed that drives the dust. Firings
@@ -628,14 +685,16 @@ impl Lidar {
         let rings = m.rings();
         let stream = Stream::new(env.seed, name_id(&self.name), time.index);
         let sensor_origin = Point3::from(self.extrinsics.translation.vector);
+        let origins: Vec<Point3<f64>> = poses.iter().map(|pose| pose * sensor_origin).collect();
+        let beams = self.beam_table();
 
         let fire = |c: usize, laser: usize| -> Option<LidarPoint> {
-            let index = (c * lasers + laser) as u64;
-            let (d_lidar, t) = self.beam(c, laser);
-            let d_base = self.extrinsics.rotation * d_lidar;
+            let k = c * lasers + laser;
+            let index = k as u64;
+            let (d_lidar, t, d_base) = (beams.d_lidar[k], beams.t[k], beams.d_base[k]);
             let pose = &poses[c];
             let ray = Ray {
-                origin: pose * sensor_origin,
+                origin: origins[c],
                 dir: nalgebra::Unit::new_unchecked(pose.rotation * d_base),
             };
             let mut hit: Option<(f64, f64, f32, SemanticClass)> =
@@ -655,13 +714,13 @@ impl Lidar {
                 ));
             }
             let t_end = hit.map_or(m.max_range_m, |h| h.0);
-            let (tau, segments) = dust_along(&dust, &sensor_origin, &d_base, t_end);
+            let tau = dust_along(&dust, &sensor_origin, &d_base, t_end);
             let mut intensity;
             if tau > 0.0 && stream.uniform(index, P_DUST) < 1.0 - (-tau).exp() {
                 // Where along the dust the return comes from: inverse of the crossed depth.
                 let mut left = stream.uniform(index, P_DUST_AT) * tau;
                 let mut at = t_end;
-                for (a, e, density) in segments {
+                for (a, e, density) in dust_segments(&dust, &sensor_origin, &d_base, t_end) {
                     let depth = density * (e - a);
                     if left <= depth {
                         at = a + left / density;

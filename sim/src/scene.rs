@@ -140,6 +140,13 @@ pub trait Scene: Sync {
     /// The first surface along `ray` with `t_min < t <= t_max`, if any.
     fn cast(&self, ray: &Ray, t_min: f64, t_max: f64) -> Option<Hit>;
 
+    /// Whether any surface lies along `ray` with `t_min < t <= t_max`; must equal
+    /// `cast(..).is_some()`. Shadow rays use it: a scene can stop at the first surface found
+    /// and skip shading it.
+    fn occluded(&self, ray: &Ray, t_min: f64, t_max: f64) -> bool {
+        self.cast(ray, t_min, t_max).is_some()
+    }
+
     /// Unit vector pointing towards the sun (world frame).
     fn sun_direction(&self) -> Vector3<f64>;
 
@@ -379,6 +386,14 @@ impl<S: Scene + ?Sized> Scene for WithActors<'_, S> {
             }
         }
         best
+    }
+
+    fn occluded(&self, ray: &Ray, t_min: f64, t_max: f64) -> bool {
+        self.scene.occluded(ray, t_min, t_max)
+            || self
+                .actors
+                .iter()
+                .any(|a| a.intersect(ray, t_min, t_max).is_some())
     }
 
     fn sun_direction(&self) -> Vector3<f64> {

@@ -102,6 +102,28 @@ pub(crate) struct TruthImage<'a> {
 }
 
 /// 16 bits of `g` from bit `shift` as a fraction in [0, 1).
+/// `x.floor()` for `0 <= x < 2^31`, inline: the baseline x86-64 target calls libm's `floorf`,
+/// several times per pixel here.
+#[inline(always)]
+fn floor_nonneg(x: f32) -> f32 {
+    x as i32 as f32
+}
+
+/// `v.round()` (half away from zero) for `|v| < 2^31`, inline for the same reason as
+/// [`floor_nonneg`]; `v - trunc(v)` is exact, so the halfway test is too.
+#[inline(always)]
+fn round_f32(v: f32) -> f32 {
+    let t = v as i32 as f32;
+    let d = v - t;
+    if d >= 0.5 {
+        t + 1.0
+    } else if d <= -0.5 {
+        t - 1.0
+    } else {
+        t
+    }
+}
+
 fn frac(g: u64, shift: u32) -> f32 {
     ((g >> shift) & 0xFFFF) as f32 / 65_536.0
 }
@@ -174,9 +196,10 @@ impl DiscBand {
     /// Each cell holds its disc with probability `p`; returns the bits of the first disc (in
     /// row-major cell order) containing `(x, y)`.
     fn at(&self, x: f32, y: f32, p: f64) -> Option<u64> {
+        // x, y are pixel coordinates (never negative).
         let (cx, cy) = (
-            (x / self.cell).floor() as i64,
-            (y / self.cell).floor() as i64,
+            floor_nonneg(x / self.cell) as i64,
+            floor_nonneg(y / self.cell) as i64,
         );
         for ny in cy - 1..=cy + 1 {
             let row = (ny - self.ny0) as usize * self.cols;
@@ -220,8 +243,9 @@ impl DisplacementRow {
     }
 
     fn at(&self, x: f32) -> f32 {
+        // x is a pixel column (never negative).
         let fx = x / self.cell;
-        let x0 = fx.floor();
+        let x0 = floor_nonneg(fx);
         let tx = fx - x0;
         let ix = x0 as usize;
         let (Some(&t0), Some(&t1), Some(&b0), Some(&b1)) = (
@@ -290,7 +314,8 @@ impl SegmentationNoise {
             let (mut sx, mut sy) = (x, y);
             if let Some((dx_row, dy_row)) = &displace {
                 let (dx, dy) = (dx_row.at(x as f32), dy_row.at(x as f32));
-                let clamp = |v: f32, n: usize| (v.round() as i64).clamp(0, n as i64 - 1) as usize;
+                let clamp =
+                    |v: f32, n: usize| (round_f32(v) as i64).clamp(0, n as i64 - 1) as usize;
                 sx = clamp(x as f32 + dx * self.boundary_px, width);
                 sy = clamp(yf + dy * self.boundary_px, height);
             }
@@ -311,6 +336,34 @@ impl SegmentationNoise {
                 label = BLOB_CLASSES[(g >> 48) as usize % BLOB_CLASSES.len()] as u8;
             }
             *o = label;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn inline_floor_and_round_match_std() {
+        for k in -40_000..40_000 {
+            let v = k as f32 * 0.000_25 + (k % 7) as f32 * 0.5;
+            assert_eq!(round_f32(v), v.round(), "{v}");
+            if v >= 0.0 {
+                assert_eq!(floor_nonneg(v), v.floor(), "{v}");
+            }
+        }
+        for v in [
+            0.5f32,
+            -0.5,
+            1.5,
+            -1.5,
+            0.499_999_97,
+            -0.499_999_97,
+            2.5,
+            1e7 + 0.5,
+        ] {
+            assert_eq!(round_f32(v), v.round(), "{v}");
         }
     }
 }

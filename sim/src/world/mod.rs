@@ -26,10 +26,10 @@ mod tile;
 mod trace;
 mod truth;
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::str::FromStr;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, RwLock};
+use std::sync::{Arc, Condvar, Mutex, RwLock};
 
 use nalgebra::{Point3, Vector3};
 
@@ -184,6 +184,10 @@ struct CacheEntry {
 /// insert beyond capacity drops the entry with the oldest mark (ties by tile key).
 struct TileCache {
     map: RwLock<HashMap<(i32, i32), CacheEntry, KeyHasher>>,
+    /// Tiles being generated now. Both casting threads tend to reach a new tile together; the
+    /// later one waits on `generated_cv` instead of generating the same tile a second time.
+    pending: Mutex<HashSet<(i32, i32), KeyHasher>>,
+    generated_cv: Condvar,
     epoch: AtomicU64,
     generated: AtomicU64,
     capacity: usize,
@@ -204,6 +208,8 @@ const LOCAL_TILES: usize = 8;
 pub(crate) struct LocalTiles {
     entries: Vec<LocalTile>,
     clock: u64,
+    /// Index of the entry returned last: consecutive lookups mostly ask for the same tile.
+    last: usize,
 }
 
 /// One entry of [`LocalTiles`].
@@ -219,7 +225,7 @@ struct LocalTile {
 
 thread_local! {
     static LOCAL: std::cell::RefCell<LocalTiles> = const {
-        std::cell::RefCell::new(LocalTiles { entries: Vec::new(), clock: 0 })
+        std::cell::RefCell::new(LocalTiles { entries: Vec::new(), clock: 0, last: 0 })
     };
 }
 
@@ -229,10 +235,11 @@ impl LocalTiles {
         self.clock += 1;
         let clock = self.clock;
         let epoch = world.cache.epoch.load(Ordering::Relaxed);
-        let found = self
-            .entries
-            .iter()
-            .position(|e| e.key == key && e.world == world.uid);
+        let is = |e: &LocalTile| e.key == key && e.world == world.uid;
+        let found = match self.entries.get(self.last) {
+            Some(e) if is(e) => Some(self.last),
+            _ => self.entries.iter().position(is),
+        };
         let i = match found {
             Some(i) => {
                 let e = &mut self.entries[i];
@@ -267,6 +274,7 @@ impl LocalTiles {
                 }
             }
         };
+        self.last = i;
         &self.entries[i].tile
     }
 }
@@ -317,6 +325,8 @@ impl World {
             terrain,
             cache: TileCache {
                 map: RwLock::new(HashMap::default()),
+                pending: Mutex::new(HashSet::default()),
+                generated_cv: Condvar::new(),
                 epoch: AtomicU64::new(1),
                 generated: AtomicU64::new(0),
                 capacity: tiles.max(4),
@@ -351,25 +361,63 @@ impl World {
         }
     }
 
+    /// The tile `key` if it is in the shared cache, marked as used now.
+    fn cached(&self, key: (i32, i32)) -> Option<Arc<Tile>> {
+        let map = self
+            .cache
+            .map
+            .read()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let e = map.get(&key)?;
+        let now = self.cache.epoch.load(Ordering::Relaxed);
+        if e.stamp.load(Ordering::Relaxed) != now {
+            e.stamp.store(now, Ordering::Relaxed);
+        }
+        Some(e.tile.clone())
+    }
+
     /// The cached tile `(tx, ty)`, generated on a miss.
     pub(crate) fn tile(&self, tx: i32, ty: i32) -> Arc<Tile> {
         let key = (tx, ty);
+        if let Some(tile) = self.cached(key) {
+            return tile;
+        }
+        // Claim the key, or wait for the thread generating it. The claim is checked against
+        // the map again under the `pending` lock, since the generator inserts before releasing.
         {
-            let map = self
+            let mut pending = self
                 .cache
-                .map
-                .read()
+                .pending
+                .lock()
                 .unwrap_or_else(std::sync::PoisonError::into_inner);
-            if let Some(e) = map.get(&key) {
-                let now = self.cache.epoch.load(Ordering::Relaxed);
-                if e.stamp.load(Ordering::Relaxed) != now {
-                    e.stamp.store(now, Ordering::Relaxed);
+            loop {
+                if let Some(tile) = self.cached(key) {
+                    return tile;
                 }
-                return e.tile.clone();
+                if pending.insert(key) {
+                    break;
+                }
+                pending = self
+                    .cache
+                    .generated_cv
+                    .wait(pending)
+                    .unwrap_or_else(std::sync::PoisonError::into_inner);
             }
         }
-        // Generate outside the lock; a racing thread may generate the same tile, which is
-        // harmless because generation is deterministic.
+        // Releases the claim (and wakes the waiters) even if generation panics.
+        struct Claim<'a>(&'a TileCache, (i32, i32));
+        impl Drop for Claim<'_> {
+            fn drop(&mut self) {
+                self.0
+                    .pending
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+                    .remove(&self.1);
+                self.0.generated_cv.notify_all();
+            }
+        }
+        let _claim = Claim(&self.cache, key);
+        // Generate outside the map's lock, so other threads keep casting into cached tiles.
         let tile = Arc::new(Tile::generate(&self.terrain, tx, ty));
         self.cache.generated.fetch_add(1, Ordering::Relaxed);
         let mut map = self
@@ -530,20 +578,30 @@ fn textured(
     }
 }
 
+/// Runs `f` with this thread's tile cache.
+#[inline]
+fn with_local<R>(f: impl FnOnce(&mut LocalTiles) -> R) -> R {
+    LOCAL.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut local) => f(&mut local),
+        // Only reachable if casting ever re-entered itself; a private cache keeps it correct.
+        Err(_) => f(&mut LocalTiles {
+            entries: Vec::new(),
+            clock: 0,
+            last: 0,
+        }),
+    })
+}
+
 impl Scene for World {
     fn cast(&self, ray: &Ray, t_min: f64, t_max: f64) -> Option<crate::scene::Hit> {
-        let cast = |local: &mut LocalTiles| {
+        with_local(|local| {
             let (t, n, s, key) = self.trace(local, ray, t_min, t_max)?;
             Some(self.shade(ray, t, n, s, local.get(self, key)))
-        };
-        LOCAL.with(|cell| match cell.try_borrow_mut() {
-            Ok(mut local) => cast(&mut local),
-            // Only reachable if casting ever re-entered itself; a private cache keeps it correct.
-            Err(_) => cast(&mut LocalTiles {
-                entries: Vec::new(),
-                clock: 0,
-            }),
         })
+    }
+
+    fn occluded(&self, ray: &Ray, t_min: f64, t_max: f64) -> bool {
+        with_local(|local| self.trace_any(local, ray, t_min, t_max))
     }
 
     fn sun_direction(&self) -> Vector3<f64> {

@@ -453,3 +453,39 @@ fn write_top_down_pictures() {
         render_top_down(&w, p, 256.0, 0.5, &both, &path).unwrap();
     }
 }
+
+#[test]
+fn occlusion_agrees_with_closest_hit() {
+    // Shadow rays use the any-hit path; it must answer exactly as `cast(..).is_some()`,
+    // including for rays that end inside the range of a hit and for short ranges.
+    for id in ["oak-savanna:7", "pine-forest:3", "desert-canyon:1"] {
+        let w = world(id);
+        let z = w.true_ground_height(10.0, 20.0);
+        let (mut hits, mut total) = (0, 0);
+        for (k, r) in fan(Point2::new(10.0, 20.0), z + 1.5).iter().enumerate() {
+            for t_max in [3.0, 40.0, 150.0] {
+                let closest = w.cast(r, 1e-4, t_max).is_some();
+                assert_eq!(
+                    w.occluded(r, 1e-4, t_max),
+                    closest,
+                    "{id} ray {k} to {t_max} m"
+                );
+                hits += usize::from(closest);
+                total += 1;
+            }
+        }
+        assert!(hits > 0 && hits < total, "{id}: {hits} of {total}");
+    }
+}
+
+#[test]
+fn concurrent_first_use_generates_each_tile_once() {
+    let w = world("oak-savanna:5");
+    std::thread::scope(|s| {
+        for _ in 0..4 {
+            s.spawn(|| w.prefetch(Point2::new(0.0, 0.0), 100.0));
+        }
+    });
+    let s = w.cache_stats();
+    assert_eq!(s.generated as usize, s.tiles, "{s:?}");
+}

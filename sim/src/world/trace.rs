@@ -140,6 +140,7 @@ fn tri_gradient(field: &[f32], k: usize, u: f64, v: f64, extra: Option<&[f32]>) 
 impl World {
     /// The exact test of one height cell over `[ta, tb]`: tall grass volume, then ground.
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn cell_test(
         &self,
         tile: &Tile,
@@ -241,7 +242,8 @@ impl World {
     /// whose height range misses the ray's heights `z_range` within the block (such an object,
     /// if hit at all, is hit inside another block it is binned in, and tested there).
     #[allow(clippy::too_many_arguments)]
-    fn block_objects(
+    #[inline(always)]
+    fn block_objects<const ANY: bool>(
         &self,
         tile: &Tile,
         bi: usize,
@@ -272,12 +274,41 @@ impl World {
                 best.t = t;
                 best.hit = Some((n, Surface::Object(idx as usize)));
                 best.updates += 1;
+                if ANY {
+                    return;
+                }
             }
         }
     }
 
     /// The first surface along the ray within `(t_min, t_max]`, with the tile it lies in.
     pub(crate) fn trace(
+        &self,
+        local: &mut LocalTiles,
+        ray: &Ray,
+        t_min: f64,
+        t_max: f64,
+    ) -> Option<Traced> {
+        self.trace_impl::<false>(local, ray, t_min, t_max)
+    }
+
+    /// Whether any surface lies along the ray within `(t_min, t_max]`: exactly
+    /// `trace(..).is_some()`, stopping at the first surface found instead of the nearest.
+    pub(crate) fn trace_any(
+        &self,
+        local: &mut LocalTiles,
+        ray: &Ray,
+        t_min: f64,
+        t_max: f64,
+    ) -> bool {
+        self.trace_impl::<true>(local, ray, t_min, t_max).is_some()
+    }
+
+    /// The traversal behind [`Self::trace`] and [`Self::trace_any`]. With `ANY` it runs exactly
+    /// as the closest-hit search until that search would first record a hit, and stops there:
+    /// a closest-hit search never loses a hit once it has one, so both agree on hit or miss.
+    #[inline(always)]
+    fn trace_impl<const ANY: bool>(
         &self,
         local: &mut LocalTiles,
         ray: &Ray,
@@ -301,7 +332,11 @@ impl World {
             return None;
         }
         let inv = (1.0 / d.x, 1.0 / d.y);
-        let zmin = |a: f64, b: f64| fmin(o.z + d.z * a, o.z + d.z * b);
+        // The ray's height is monotonic in t and every caller passes a <= b, so the lower end
+        // is known up front (the same product as the min of both ends, bit for bit).
+        let down = d.z < 0.0;
+        let zmin = |a: f64, b: f64| o.z + d.z * if down { b } else { a };
+        let zmax = |a: f64, b: f64| o.z + d.z * if down { a } else { b };
         let mut best = Best {
             t: t1,
             hit: None,
@@ -368,8 +403,13 @@ impl World {
                                 let lb = lbj * NB + lbi;
                                 let zm = zmin(ba, bb);
                                 if zm <= f64::from(tile.block_obj_top[lb]) {
-                                    let zr = (zm, fmax(o.z + d.z * ba, o.z + d.z * bb));
-                                    self.block_objects(tile, lbi, lbj, ray, t_min, zr, &mut best);
+                                    let zr = (zm, zmax(ba, bb));
+                                    self.block_objects::<ANY>(
+                                        tile, lbi, lbj, ray, t_min, zr, &mut best,
+                                    );
+                                    if ANY && best.hit.is_some() {
+                                        return true;
+                                    }
                                 }
                                 if zm <= f64::from(tile.block_top[lb]) {
                                     let (ci0, cj0) = (bi * BC as i64, bj * BC as i64);
