@@ -316,6 +316,22 @@ struct TopicEntry {
     next_sequence: u32,
 }
 
+/// Checks, before any work starts, that `out` can name a new recording: its directory exists.
+/// Commands call this first so that a long run does not fail at its very end.
+pub fn check_output_path(out: &Path) -> Result<(), RecordingError> {
+    let parent = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    if !parent.is_dir() {
+        return Err(RecordingError::InvalidPath {
+            path: out.to_path_buf(),
+            reason: "its directory does not exist; create it or choose another output path",
+        });
+    }
+    Ok(())
+}
+
 /// Writes a typed MCAP recording under a temporary name and publishes it on [`Self::finish`].
 pub struct RecordingWriter {
     mcap: Option<mcap::Writer<BufWriter<File>>>,
@@ -2532,6 +2548,15 @@ mod tests {
             w.write("/odom", T0 + i * 1_000_000, &odometry(i)).unwrap();
         }
         w.finish().unwrap()
+    }
+
+    #[test]
+    fn output_paths_need_an_existing_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(check_output_path(&dir.path().join("a.mcap")).is_ok());
+        assert!(check_output_path(Path::new("a.mcap")).is_ok());
+        let e = check_output_path(&dir.path().join("missing/a.mcap")).unwrap_err();
+        assert!(e.to_string().contains("does not exist"), "{e}");
     }
 
     #[test]

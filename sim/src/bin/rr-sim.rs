@@ -137,18 +137,7 @@ fn drive_from(args: &DriveArgs) -> Result<Drive> {
 }
 
 fn check_writable_parent(out: &Path) -> Result<()> {
-    let parent = match out.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
-    if !parent.is_dir() {
-        bail!(
-            "cannot write {}: directory {} does not exist",
-            out.display(),
-            parent.display()
-        );
-    }
-    Ok(())
+    Ok(gridmap::recording::check_output_path(out)?)
 }
 
 fn main() -> Result<()> {
