@@ -68,7 +68,7 @@ xracer-report: setup
 	python3 scripts/splice-section xracer/README.md accuracy $(REPORT_OUT)/accuracy.md
 
 bench: setup
-	cargo bench --locked -p rr-gridmap -p rr-sim -p rr-xracer --benches
+	cargo bench --locked -p rr-gridmap -p rr-sim -p rr-xracer -p rr-hindsight --benches
 
 clean:
 	cargo clean
