@@ -15,7 +15,23 @@ use rayon::prelude::*;
 /// Cost: O(rows x cols): the nearest observed cell in each of the four directions comes from one
 /// sweep per direction, not from a search per cell.
 pub fn fill_gaps(data: &mut [f32], rows: usize, cols: usize, max_cells: usize) -> usize {
-    if data.len() != rows * cols || max_cells == 0 || cols == 0 {
+    fill_gaps_where(data, rows, cols, max_cells, None)
+}
+
+/// [`fill_gaps`] restricted to the unknown cells marked in `target` (all when `None`); the
+/// others stay unknown and rows without a target cost only a scan.
+fn fill_gaps_where(
+    data: &mut [f32],
+    rows: usize,
+    cols: usize,
+    max_cells: usize,
+    target: Option<&[bool]>,
+) -> usize {
+    if data.len() != rows * cols
+        || max_cells == 0
+        || cols == 0
+        || target.is_some_and(|t| t.len() != rows * cols)
+    {
         return 0;
     }
     let reach = 3 * max_cells.min(10_000);
@@ -78,10 +94,14 @@ pub fn fill_gaps(data: &mut [f32], rows: usize, cols: usize, max_cells: usize) -
         .map_init(
             || (vec![none; cols], vec![none; cols]),
             |(left, right), (r, out)| {
+                let wanted = target.map(|t| &t[r * cols..(r + 1) * cols]);
+                if wanted.is_some_and(|w| !w.iter().any(|&b| b)) {
+                    return 0;
+                }
                 sweep(out, left, right, reach);
                 let mut filled = 0;
                 for (c, o) in out.iter_mut().enumerate() {
-                    if !o.is_nan() {
+                    if !o.is_nan() || wanted.is_some_and(|w| !w[c]) {
                         continue;
                     }
                     let k = r * cols + c;
@@ -145,20 +165,22 @@ pub fn ground_under_vegetation(
         return 0;
     }
     let is_veg = |z: f32, v: f32| !z.is_nan() && v >= p.share;
-    let mut ground: Vec<f32> = elevation
+    let veg: Vec<bool> = elevation
         .par_iter()
         .zip(vegetation.par_iter())
-        .map(|(&z, &v)| if is_veg(z, v) { f32::NAN } else { z })
+        .map(|(&z, &v)| is_veg(z, v))
         .collect();
-    let changed = ground
-        .par_iter()
-        .zip(elevation.par_iter())
-        .filter(|(g, z)| g.is_nan() && !z.is_nan())
-        .count();
+    let changed = veg.par_iter().filter(|&&b| b).count();
     if changed == 0 {
         return 0;
     }
-    fill_gaps(&mut ground, rows, cols, p.bridge_cells);
+    let mut ground: Vec<f32> = elevation
+        .par_iter()
+        .zip(veg.par_iter())
+        .map(|(&z, &b)| if b { f32::NAN } else { z })
+        .collect();
+    // Only vegetation cells need a bridge; unknown cells are left to the gap fill.
+    fill_gaps_where(&mut ground, rows, cols, p.bridge_cells, Some(&veg));
     let estimate = |z: f32, v: f32, g: f32| {
         if !is_veg(z, v) {
             z
@@ -556,6 +578,14 @@ mod tests {
                     x.to_bits() == y.to_bits(),
                     "{rows}x{cols} cell {i}: {x} vs {y}"
                 );
+            }
+            // Restricted to a target mask: the same values there, nothing elsewhere.
+            let mask: Vec<bool> = (0..rows * cols).map(|_| next() % 3 == 0).collect();
+            let mut m = d.clone();
+            fill_gaps_where(&mut m, rows, cols, max_cells, Some(&mask));
+            for i in 0..rows * cols {
+                let want = if mask[i] { a[i] } else { d[i] };
+                assert!(m[i].to_bits() == want.to_bits(), "masked cell {i}");
             }
         }
     }

@@ -371,7 +371,8 @@ pub struct XRacer {
     epoch_ns: Option<u64>,
     stats: InputStats,
     warned_geometry_only: bool,
-    last_prune: Option<f32>,
+    /// The ring part the next map prunes (see [`PRUNE_PARTS`]).
+    prune_part: usize,
     pending: UpdateTimings,
     last_timings: UpdateTimings,
     sequence: u64,
@@ -398,7 +399,7 @@ impl XRacer {
             epoch_ns: None,
             stats: InputStats::default(),
             warned_geometry_only: false,
-            last_prune: None,
+            prune_part: 0,
             pending: UpdateTimings::default(),
             last_timings: UpdateTimings::default(),
             sequence: 0,
@@ -752,14 +753,17 @@ impl XRacer {
         };
         let started = Instant::now();
         let layers = self.map.extract(ix0, iy0, cells, cells, t, &params);
-        // Pruning walks every column; once a second bounds the memory just as well.
-        if self
-            .last_prune
-            .is_none_or(|last| t - last >= 1.0 || t < last)
-        {
-            self.map.prune(t, c.prune_weight as f32, vx, vy);
-            self.last_prune = Some(t);
-        }
+        // Each map prunes one part of the ring, so every column is visited once per
+        // PRUNE_PARTS maps (one second at 10 Hz), which bounds the memory just as well.
+        self.map.prune_part(
+            t,
+            c.prune_weight as f32,
+            vx,
+            vy,
+            self.prune_part,
+            PRUNE_PARTS,
+        );
+        self.prune_part = (self.prune_part + 1) % PRUNE_PARTS;
 
         // Cell (0, 0) is world cell (ix0, iy0): the centre lies on a cell corner of the voxel
         // grid, so map cells and voxel columns coincide.
@@ -863,6 +867,9 @@ impl Rigid {
         self.r[(2, 0)] * p.x + self.r[(2, 1)] * p.y + self.r[(2, 2)] * p.z + self.t.z
     }
 }
+
+/// Maps per full pass of the voxel map's pruning.
+const PRUNE_PARTS: usize = 10;
 
 /// Milliseconds since `t`.
 fn ms(t: Instant) -> f64 {

@@ -230,6 +230,10 @@ pub struct VoxelMap {
     columns: Vec<Column>,
     /// Per ring slot, what the extraction needs of the column's surface (see [`SurfaceCache`]).
     surfaces: Vec<SurfaceCache>,
+    /// Pass 1's per-output-cell buffers, kept between maps: fresh multi-MB buffers cost page
+    /// faults on every map.
+    scratch_surfaces: Vec<Surface>,
+    scratch_lowest: Vec<f32>,
     half_life_s: f32,
     hard: [f32; NUM_CLASSES],
     soft: [f32; NUM_CLASSES],
@@ -251,6 +255,8 @@ impl VoxelMap {
             side,
             columns: vec![Column::default(); side * side],
             surfaces: vec![SurfaceCache::STALE; side * side],
+            scratch_surfaces: Vec::new(),
+            scratch_lowest: Vec::new(),
             half_life_s: half_life_s.max(1e-3) as f32,
             hard,
             soft,
@@ -367,12 +373,30 @@ impl VoxelMap {
 
     /// Drops voxels whose weight decayed below `min_weight` at time `t`, and the columns of
     /// cells outside the window centred on cell `(cx, cy)`, bounding the memory.
+    #[cfg(test)]
     pub(crate) fn prune(&mut self, t: f32, min_weight: f32, cx: i32, cy: i32) {
+        self.prune_part(t, min_weight, cx, cy, 0, 1);
+    }
+
+    /// [`Self::prune`] for the ring rows of part `part` of `parts` equal parts: pruning every
+    /// column at once was a spike of several map periods' worth of extraction time.
+    pub(crate) fn prune_part(
+        &mut self,
+        t: f32,
+        min_weight: f32,
+        cx: i32,
+        cy: i32,
+        part: usize,
+        parts: usize,
+    ) {
         let half_life = self.half_life_s;
         let half = (self.side / 2) as i32;
-        self.columns
+        let n = self.side;
+        let parts = parts.clamp(1, n.max(1));
+        let (r0, r1) = (part % parts * n / parts, (part % parts + 1) * n / parts);
+        self.columns[r0 * n..r1 * n]
             .par_iter_mut()
-            .zip(self.surfaces.par_iter_mut())
+            .zip(self.surfaces[r0 * n..r1 * n].par_iter_mut())
             .for_each(|(col, cached)| {
                 if let Some((ix, iy)) = col.key {
                     if (ix - cx).abs() > half || (iy - cy).abs() > half {
@@ -436,8 +460,10 @@ impl VoxelMap {
         let cache_rows: Vec<&mut [SurfaceCache]> = (0..rows.min(n))
             .filter_map(|r| ring_rows[(iy0 + r as i32).rem_euclid(n as i32) as usize].take())
             .collect();
-        let mut surfaces: Vec<Surface> = vec![Surface::NONE; rows * cols];
-        let mut lowest = vec![f32::NAN; rows * cols];
+        let mut surfaces = std::mem::take(&mut self.scratch_surfaces);
+        let mut lowest = std::mem::take(&mut self.scratch_lowest);
+        surfaces.resize(rows * cols, Surface::NONE);
+        lowest.resize(rows * cols, f32::NAN);
         surfaces
             .par_chunks_mut(cols)
             .zip(lowest.par_chunks_mut(cols))
@@ -453,10 +479,10 @@ impl VoxelMap {
                         *entry = SurfaceCache::of(column(r, c), (ix, iy), t, half_life, p, res);
                         s = entry.evaluate((ix, iy), t, half_life, p.occupied_weight);
                     }
-                    if let Some(Some(s)) = s {
-                        *o = s;
-                        *l = s.z;
-                    }
+                    // Every cell is written: the buffers hold the previous map's values.
+                    let s = s.flatten().unwrap_or(Surface::NONE);
+                    *o = s;
+                    *l = s.z;
                 }
             });
         // Pass 2: the ground reference, the lowest surface within the reference radius; voxels
@@ -519,6 +545,8 @@ impl VoxelMap {
                     rel[c] = 1.0 - (-n_obs / p.reliability_points.max(1e-3)).exp();
                 }
             });
+        self.scratch_surfaces = surfaces;
+        self.scratch_lowest = lowest;
         out
     }
 }
