@@ -105,32 +105,43 @@ fn fill_gaps_where(
                         continue;
                     }
                     let k = r * cols + c;
-                    let (mut sum, mut wsum) = (0.0f32, 0.0f32);
-                    let mut nearest: Option<(f32, u16)> = None;
-                    for (a, b) in [(left[c], right[c]), (down[k], up[k])] {
-                        if a.1 > 0 && b.1 > 0 {
-                            let (da, db) = (f32::from(a.1), f32::from(b.1));
-                            let span = da + db;
-                            sum += (a.0 * db + b.0 * da) / span / span;
-                            wsum += 1.0 / span;
-                        }
-                        for s in [a, b] {
-                            if s.1 > 0 && nearest.is_none_or(|n| s.1 < n.1) {
-                                nearest = Some(s);
-                            }
-                        }
-                    }
-                    let Some(n) = nearest else { continue };
-                    if usize::from(n.1) > max_cells {
+                    let Some(z) = bridge([(left[c], right[c]), (down[k], up[k])], max_cells) else {
                         continue;
-                    }
-                    *o = if wsum > 0.0 { sum / wsum } else { n.0 };
+                    };
+                    *o = z;
                     filled += 1;
                 }
                 filled
             },
         )
         .sum()
+}
+
+/// The fill value of an unknown cell from its nearest observed cells (value, distance; distance
+/// 0 = none) before and after it along each axis: the weighted linear bridges where an axis has
+/// both, else the nearest observed value; `None` when nothing lies within `max_cells`.
+#[inline]
+fn bridge(axes: [((f32, u16), (f32, u16)); 2], max_cells: usize) -> Option<f32> {
+    let (mut sum, mut wsum) = (0.0f32, 0.0f32);
+    let mut nearest: Option<(f32, u16)> = None;
+    for (a, b) in axes {
+        if a.1 > 0 && b.1 > 0 {
+            let (da, db) = (f32::from(a.1), f32::from(b.1));
+            let span = da + db;
+            sum += (a.0 * db + b.0 * da) / span / span;
+            wsum += 1.0 / span;
+        }
+        for s in [a, b] {
+            if s.1 > 0 && nearest.is_none_or(|n| s.1 < n.1) {
+                nearest = Some(s);
+            }
+        }
+    }
+    let n = nearest?;
+    if usize::from(n.1) > max_cells {
+        return None;
+    }
+    Some(if wsum > 0.0 { sum / wsum } else { n.0 })
 }
 
 /// Parameters of [`ground_under_vegetation`].
@@ -339,8 +350,8 @@ fn split_bands<'a, T>(
 mod tests {
     use super::*;
 
-    /// The previous implementation (transposed copy, four stored sweeps): the rewrite must
-    /// agree with it bit for bit.
+    /// The previous sweeps (a transposed copy and four stored sweeps; the per-cell rule is
+    /// shared): the rewrite must agree with it bit for bit.
     fn fill_gaps_reference(data: &mut [f32], rows: usize, cols: usize, max_cells: usize) -> usize {
         if data.len() != rows * cols || max_cells == 0 {
             return 0;
@@ -404,26 +415,11 @@ mod tests {
                         continue;
                     }
                     let kt = c * rows + r;
-                    let (mut sum, mut wsum) = (0.0f32, 0.0f32);
-                    let mut nearest: Option<(f32, u16)> = None;
-                    for (a, b) in [(left[k], right[k]), (down[kt], up[kt])] {
-                        if a.1 > 0 && b.1 > 0 {
-                            let (da, db) = (f32::from(a.1), f32::from(b.1));
-                            let span = da + db;
-                            sum += (a.0 * db + b.0 * da) / span / span;
-                            wsum += 1.0 / span;
-                        }
-                        for s in [a, b] {
-                            if s.1 > 0 && nearest.is_none_or(|n| s.1 < n.1) {
-                                nearest = Some(s);
-                            }
-                        }
-                    }
-                    let Some(n) = nearest else { continue };
-                    if usize::from(n.1) > max_cells {
+                    let Some(z) = bridge([(left[k], right[k]), (down[kt], up[kt])], max_cells)
+                    else {
                         continue;
-                    }
-                    *o = if wsum > 0.0 { sum / wsum } else { n.0 };
+                    };
+                    *o = z;
                     filled += 1;
                 }
                 filled
