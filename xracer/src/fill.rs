@@ -361,27 +361,10 @@ mod tests {
         // Nearest observed cell before/after each cell of a line, as (value, distance); distance 0
         // means none within reach.
         let none = (f32::NAN, 0u16);
+        // The line sweep itself is shared; the layout around it (transposed copy, four stored
+        // sweeps) is what the rewrite changed.
         let sweep = |line: &[f32], lo: &mut [(f32, u16)], hi: &mut [(f32, u16)]| {
-            let mut last: Option<(f32, usize)> = None;
-            for (i, (slot, &v)) in lo.iter_mut().zip(line).enumerate() {
-                *slot = match last {
-                    Some((z, j)) if i - j <= reach => (z, (i - j) as u16),
-                    _ => none,
-                };
-                if !v.is_nan() {
-                    last = Some((v, i));
-                }
-            }
-            last = None;
-            for (i, (slot, &v)) in hi.iter_mut().zip(line).enumerate().rev() {
-                *slot = match last {
-                    Some((z, j)) if j - i <= reach => (z, (j - i) as u16),
-                    _ => none,
-                };
-                if !v.is_nan() {
-                    last = Some((v, i));
-                }
-            }
+            super::sweep(line, lo, hi, reach)
         };
         // Rows in parallel; columns as rows of the transposed layer.
         let mut left = vec![none; rows * cols];
