@@ -20,8 +20,9 @@ export CARGO_TERM_COLOR ?= always
 
 DEMO_OUT ?= $(CURDIR)/out/demo
 REPORT_OUT ?= $(CURDIR)/out/xracer-report
+LABEL_OUT ?= $(CURDIR)/out/hindsight-report
 
-.PHONY: help setup build test lint unit demo bench xracer-report clean distclean
+.PHONY: help setup build test lint unit demo bench xracer-report hindsight-report clean distclean
 
 help:
 	@echo "make demo | make test | make bench | make build | make clean"
@@ -44,7 +45,7 @@ unit: setup
 test: lint unit
 
 demo: setup
-	cargo build --release --locked -p rr-gridmap -p rr-sim -p rr-xracer --bins
+	cargo build --release --locked -p rr-gridmap -p rr-sim -p rr-xracer -p rr-hindsight --bins
 	target/release/rr-recording demo --out $(DEMO_OUT)
 	target/release/rr-sim record --world oak-savanna:7 --route trail --duration 10s --preset cpu \
 	  --out $(DEMO_OUT)/sim_oak-savanna-7.mcap
@@ -55,6 +56,29 @@ demo: setup
 	  --out $(DEMO_OUT)/gallery/map.png
 	target/release/rr-xracer run $(DEMO_OUT)/sim_oak-savanna-7.mcap --out $(DEMO_OUT)/xracer.mcap
 	target/release/rr-xracer report --drive $(DEMO_OUT)/sim_oak-savanna-7.mcap
+	target/release/rr-dataset build --root $(DEMO_OUT)/datasets --drive $(DEMO_OUT)/sim_oak-savanna-7.mcap \
+	  --xracer $(DEMO_OUT)/xracer.mcap --preset cpu | tee $(DEMO_OUT)/dataset.txt
+	target/release/rr-dataset show --root $(DEMO_OUT)/datasets $$(awk '/^snapshot/ {print $$2}' $(DEMO_OUT)/dataset.txt)
+	target/release/rr-eval --root $(DEMO_OUT)/datasets --snapshot $$(awk '/^snapshot/ {print $$2}' $(DEMO_OUT)/dataset.txt) \
+	  --split val --reference hindsight --sources xracer,truth --out $(DEMO_OUT)/eval
+	@echo "evaluation report: $(DEMO_OUT)/eval/report.md"
+
+# Label fidelity in hindsight/README.md: the held-out drive (test seed 9001) mapped by X-Racer on
+# the paper's 100 m grid, its hindsight labels and X-Racer's online maps both scored against the
+# simulator's truth, ahead of the vehicle, per 5 m band.
+hindsight-report: setup
+	cargo build --release --locked -p rr-sim -p rr-xracer -p rr-hindsight --bins
+	rm -rf $(LABEL_OUT) && mkdir -p $(LABEL_OUT)
+	target/release/rr-sim record --world oak-savanna:9001 --route trail --duration 40s \
+	  --preset cpu --out $(LABEL_OUT)/heldout.mcap
+	target/release/rr-xracer run $(LABEL_OUT)/heldout.mcap --preset paper --out $(LABEL_OUT)/xracer.mcap
+	target/release/rr-dataset build --root $(LABEL_OUT)/datasets --drive $(LABEL_OUT)/heldout.mcap \
+	  --xracer $(LABEL_OUT)/xracer.mcap --preset paper --truth-only \
+	  --split world --test-world oak-savanna:9001 | tee $(LABEL_OUT)/dataset.txt
+	target/release/rr-eval --root $(LABEL_OUT)/datasets --snapshot $$(awk '/^snapshot/ {print $$2}' $(LABEL_OUT)/dataset.txt) \
+	  --split test --reference truth --sources xracer,hindsight --region ahead \
+	  --out $(LABEL_OUT)/eval --compare-md $(LABEL_OUT)/fidelity.md
+	python3 scripts/splice-section hindsight/README.md fidelity $(LABEL_OUT)/fidelity.md
 
 # X-Racer's accuracy table in xracer/README.md: a held-out drive (test seed 9001, never used
 # while tuning) against the simulator's truth.

@@ -6,16 +6,22 @@
 //! - [`metrics`]: paper Section IV: traversability MSE/WMSE, elevation MAE/WMAE, hazard-detection
 //!   precision/recall/F1, in total and per distance band, and per-cell error maps; used alike by
 //!   training, evaluation, the hub's gate and the edge's shadow mode.
+//! - [`eval`]: the evaluation report: map sources scored against a reference over many samples,
+//!   as Markdown tables (paper Tables II, III), PNG plots (Figs. 8–10) and JSON.
+//! - [`dataset`]: recordings turned into content-addressed dataset snapshots (`rr-dataset`).
 //!
 //! See `README.md` beside this crate for the fusion design, its memory bound and the metric
 //! definitions.
 
 mod cut;
+pub mod dataset;
+pub mod eval;
 pub mod fusion;
 pub mod lattice;
 pub mod metrics;
 mod patch;
 
+pub use eval::{EvalConfig, EvalError, EvalReport, Evaluation, SampleOutcome, SourceReport};
 pub use fusion::{
     FusionStats, HindsightConfig, HindsightError, HindsightFusion, HindsightLabel, LabelOutcome,
     SampleRequest, SkipReason, naive_label,

@@ -651,6 +651,127 @@ impl MetricsAccumulator {
     }
 }
 
+/// The raw sums behind one distance band's numbers, so that bands can be pooled into wider ones
+/// (or merged across runs) by adding counts, never by averaging averages.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct BandSums {
+    /// Inner edge, metres.
+    pub from_m: f64,
+    /// Outer edge, metres.
+    pub to_m: f64,
+    /// Traversability squared-error sums.
+    pub traversability: ErrorSums,
+    /// Hazard confusion counts.
+    pub hazard: HazardCounts,
+    /// Elevation absolute-error sums.
+    pub elevation: ErrorSums,
+    /// Elevation sums over observed cells.
+    pub elevation_observed: ErrorSums,
+    /// Elevation sums over unobserved cells.
+    pub elevation_unobserved: ErrorSums,
+}
+
+impl BandSums {
+    /// Adds another band's sums; the edges widen to cover both.
+    pub fn merge(&mut self, other: &BandSums) {
+        self.from_m = self.from_m.min(other.from_m);
+        self.to_m = self.to_m.max(other.to_m);
+        self.traversability.merge(&other.traversability);
+        self.hazard.merge(&other.hazard);
+        self.elevation.merge(&other.elevation);
+        self.elevation_observed.merge(&other.elevation_observed);
+        self.elevation_unobserved.merge(&other.elevation_unobserved);
+    }
+
+    /// The band's numbers, as [`MetricsReport`]'s bands give them.
+    pub fn summary(&self) -> DistanceBand {
+        DistanceBand {
+            from_m: self.from_m,
+            to_m: self.to_m,
+            traversability: TraversabilitySummary::of(&self.traversability, &self.hazard),
+            elevation: ElevationSummary::of(&self.elevation),
+            elevation_observed: ElevationSummary::of(&self.elevation_observed),
+            elevation_unobserved: ElevationSummary::of(&self.elevation_unobserved),
+        }
+    }
+}
+
+/// Pools consecutive bands of width `base_width_m` into bands of `width_m` (a whole multiple of
+/// it, e.g. 1 m bands into 5 m: 0–5, 5–10, …) by adding their sums. The last band may hold fewer
+/// base bands; its edges are still the nominal `[k·w, (k+1)·w)`.
+pub fn pool_bands(
+    bands: &[BandSums],
+    base_width_m: f64,
+    width_m: f64,
+) -> Result<Vec<BandSums>, MetricsError> {
+    if !(base_width_m.is_finite() && base_width_m > 0.0 && width_m.is_finite() && width_m > 0.0) {
+        return Err(MetricsError::Config(format!(
+            "band widths {base_width_m} m and {width_m} m must be finite and positive"
+        )));
+    }
+    let ratio = width_m / base_width_m;
+    let group = ratio.round();
+    // Pooling partial base bands would need the cells, which the sums no longer have.
+    if group < 1.0 || (ratio - group).abs() > 1e-9 * ratio.max(1.0) {
+        return Err(MetricsError::Config(format!(
+            "band width {width_m} m is not a whole multiple of the {base_width_m} m bands; \
+             choose a multiple such as {}",
+            base_width_m * ratio.ceil().max(1.0)
+        )));
+    }
+    let group = group as usize;
+    Ok(bands
+        .chunks(group)
+        .enumerate()
+        .map(|(k, chunk)| {
+            let mut pooled = BandSums {
+                from_m: k as f64 * width_m,
+                to_m: (k + 1) as f64 * width_m,
+                ..BandSums::default()
+            };
+            for b in chunk {
+                pooled.traversability.merge(&b.traversability);
+                pooled.hazard.merge(&b.hazard);
+                pooled.elevation.merge(&b.elevation);
+                pooled.elevation_observed.merge(&b.elevation_observed);
+                pooled.elevation_unobserved.merge(&b.elevation_unobserved);
+            }
+            pooled
+        })
+        .collect())
+}
+
+impl MetricsAccumulator {
+    /// The raw sums of every distance band, from the vehicle outwards.
+    pub fn band_sums(&self) -> Vec<BandSums> {
+        (0..self.bins.len())
+            .map(|k| {
+                let (from_m, to_m) = self.bins.range_m(k);
+                BandSums {
+                    from_m,
+                    to_m,
+                    traversability: self.trav[k],
+                    hazard: self.hazard[k],
+                    elevation: self.elev[k],
+                    elevation_observed: self.elev_observed[k],
+                    elevation_unobserved: self.elev_unobserved[k],
+                }
+            })
+            .collect()
+    }
+
+    /// The numbers per band of `width_m` (a whole multiple of the accumulator's band width),
+    /// pooled from the sums of the narrower bands.
+    pub fn pooled_bands(&self, width_m: f64) -> Result<Vec<DistanceBand>, MetricsError> {
+        Ok(
+            pool_bands(&self.band_sums(), self.bins.bin_width_m, width_m)?
+                .iter()
+                .map(BandSums::summary)
+                .collect(),
+        )
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
@@ -966,5 +1087,64 @@ mod tests {
             a.traversability_error_map().count,
             all.traversability_error_map().count
         );
+    }
+
+    #[test]
+    fn pooled_bands_equal_wider_bands_computed_directly() {
+        // A 6 x 6 grid at 1 m: distances up to 3.5 m, bands 0..3 at 1 m, 0..1 at 2 m.
+        let cfg = |w| MetricsConfig {
+            fatal_risk: 0.5,
+            bin_width_m: w,
+        };
+        let mut narrow =
+            MetricsAccumulator::new(cfg(1.0), DistanceBins::new(6, 6, 1.0, 1.0).unwrap()).unwrap();
+        let mut wide =
+            MetricsAccumulator::new(cfg(2.0), DistanceBins::new(6, 6, 1.0, 2.0).unwrap()).unwrap();
+        let pred: Vec<f32> = (0..36).map(|i| (i % 7) as f32 / 6.0).collect();
+        let target: Vec<f32> = (0..36).map(|i| (i % 5) as f32 / 4.0).collect();
+        let observed: Vec<bool> = (0..36).map(|i| i % 3 == 0).collect();
+        for a in [&mut narrow, &mut wide] {
+            a.add_traversability(TraversabilityInput {
+                prediction: &pred,
+                target: &target,
+                reliability: Some(&target),
+                valid: None,
+            })
+            .unwrap();
+            a.add_elevation(ElevationInput {
+                prediction: &pred,
+                target: &target,
+                reliability: None,
+                valid: None,
+                observed: Some(&observed),
+            })
+            .unwrap();
+        }
+        let pooled = narrow.pooled_bands(2.0).unwrap();
+        let direct = wide.report().bands;
+        assert_eq!(pooled.len(), direct.len());
+        for (p, d) in pooled.iter().zip(&direct) {
+            assert_eq!((p.from_m, p.to_m), (d.from_m, d.to_m));
+            assert_eq!(
+                p.traversability.hazard_counts,
+                d.traversability.hazard_counts
+            );
+            assert_eq!(p.traversability.cells, d.traversability.cells);
+            assert!(close(p.traversability.mse, d.traversability.mse.unwrap()));
+            assert!(close(p.traversability.wmse, d.traversability.wmse.unwrap()));
+            assert!(close(
+                p.elevation_observed.mae,
+                d.elevation_observed.mae.unwrap()
+            ));
+            assert!(close(
+                p.elevation_unobserved.wmae,
+                d.elevation_unobserved.wmae.unwrap()
+            ));
+        }
+        // Pooling by the base width is the identity; a non-multiple is an error.
+        let same = narrow.pooled_bands(1.0).unwrap();
+        assert_eq!(same, narrow.report().bands);
+        assert!(narrow.pooled_bands(1.5).is_err());
+        assert!(narrow.pooled_bands(0.0).is_err());
     }
 }
