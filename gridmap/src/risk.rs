@@ -356,6 +356,14 @@ fn zeroed<T: Default + Send>(n: usize) -> Vec<T> {
     (0..n).into_par_iter().map(|_| T::default()).collect()
 }
 
+/// Makes `v` hold `n` values, keeping its storage when it already does (every value is
+/// overwritten by the caller, so the old contents do not matter).
+fn reuse<T: Default + Send>(v: &mut Vec<T>, n: usize) {
+    if v.len() != n {
+        *v = zeroed(n);
+    }
+}
+
 /// Splits `buf` into `N` consecutive planes of `len` values (`buf` holds at least `N · len`).
 fn planes<const N: usize>(buf: &mut [f64], len: usize) -> [&mut [f64]; N] {
     let mut rest = buf;
@@ -561,6 +569,7 @@ fn step_extremes<const L: usize>(
 }
 
 /// Output of the first pass.
+#[derive(Debug, Clone, Default)]
 struct PlaneFit {
     slope: Vec<f32>,
     roughness: Vec<f32>,
@@ -580,7 +589,8 @@ fn plane_fit(
     (k, ks): (usize, usize),
     resolution: f64,
     cfg: &RiskConfig,
-) -> PlaneFit {
+    out: &mut PlaneFit,
+) {
     let n = rows * cols;
     // Heights relative to one known value keep the squared moments small.
     let z0 = elevation
@@ -589,13 +599,11 @@ fn plane_fit(
         .find(|v| v.is_finite())
         .map_or(0.0, f64::from);
     let pad = k.max(ks);
-    let mut out = PlaneFit {
-        slope: zeroed(n),
-        roughness: zeroed(n),
-        smooth: zeroed(n),
-        step: zeroed(n),
-        negative_step: zeroed(n),
-    };
+    reuse(&mut out.slope, n);
+    reuse(&mut out.roughness, n);
+    reuse(&mut out.smooth, n);
+    reuse(&mut out.step, n);
+    reuse(&mut out.negative_step, n);
     // The mask sums of a window with every cell known, as `mask_sums` gives them.
     let side = 2 * k + 1;
     let full = mask_sums((side, side), (k, k), k, |_, _| true);
@@ -751,10 +759,10 @@ fn plane_fit(
                 *heights = zp.z;
             },
         );
-    out
 }
 
 /// Per-cell layers of the second pass.
+#[derive(Debug, Clone, Default)]
 struct CellRisks {
     curvature: Vec<f32>,
     semantic: Vec<f32>,
@@ -768,17 +776,15 @@ fn cell_risks(
     elevation: &[f32],
     plane: &PlaneFit,
     (rows, cols): (usize, usize),
-    d: usize,
-    resolution: f64,
+    (d, resolution): (usize, f64),
     (hard, soft): (Option<&[f32]>, Option<&[f32]>),
     cfg: &RiskConfig,
-) -> CellRisks {
+    out: &mut CellRisks,
+) {
     let n = rows * cols;
-    let mut out = CellRisks {
-        curvature: zeroed(n),
-        semantic: zeroed(n),
-        combined: zeroed(n),
-    };
+    reuse(&mut out.curvature, n);
+    reuse(&mut out.semantic, n);
+    reuse(&mut out.combined, n);
     let h2 = (d as f64 * resolution).powi(2);
     let (critical, hard_risk, soft_risk) = (
         cfg.critical_curvature,
@@ -879,12 +885,19 @@ fn cell_risks(
                 }
             },
         );
-    out
 }
 
-/// Gaussian CVaR of the combined risks over the footprint window of half-width `kf`.
-fn wheel_risk(combined: &[f32], rows: usize, cols: usize, kf: usize, factor: f64) -> Vec<f32> {
-    let mut wheel = zeroed::<f32>(rows * cols);
+/// Gaussian CVaR of the combined risks over the footprint window of half-width `kf`, into
+/// `wheel`.
+fn wheel_risk(
+    combined: &[f32],
+    rows: usize,
+    cols: usize,
+    kf: usize,
+    factor: f64,
+    wheel: &mut Vec<f32>,
+) {
+    reuse(wheel, rows * cols);
     let band = band_rows(rows);
     let slots = 2 * kf + 1;
     let plane = 3 * cols;
@@ -952,7 +965,6 @@ fn wheel_risk(combined: &[f32], rows: usize, cols: usize, kf: usize, factor: f64
                 }
             }
         });
-    wheel
 }
 
 /// Computes every risk layer from a row-major elevation layer (metres, NaN = unknown) and optional
@@ -968,6 +980,69 @@ pub fn compute(
     soft: Option<&[f32]>,
     cfg: &RiskConfig,
 ) -> Result<RiskLayers, RiskError> {
+    let mut buffers = RiskBuffers::default();
+    compute_into(
+        elevation,
+        rows,
+        cols,
+        resolution,
+        (hard, soft),
+        cfg,
+        &mut buffers,
+    )?;
+    Ok(buffers.into_layers())
+}
+
+/// The layers of [`compute_into`], kept between calls: a caller that computes a map per update
+/// reuses their storage instead of allocating (and faulting in) about 40 bytes per cell each time.
+#[derive(Debug, Clone, Default)]
+pub struct RiskBuffers {
+    rows: usize,
+    cols: usize,
+    plane: PlaneFit,
+    cells: CellRisks,
+    wheel: Vec<f32>,
+}
+
+impl RiskBuffers {
+    /// The wheel risk of the last computation (the traversability, see [`RiskLayers::wheel`]).
+    pub fn wheel(&self) -> &[f32] {
+        &self.wheel
+    }
+
+    /// A copy of every layer of the last computation.
+    pub fn to_layers(&self) -> RiskLayers {
+        self.clone().into_layers()
+    }
+
+    /// Every layer of the last computation, giving up the storage.
+    pub fn into_layers(self) -> RiskLayers {
+        RiskLayers {
+            rows: self.rows,
+            cols: self.cols,
+            slope: self.plane.slope,
+            curvature: self.cells.curvature,
+            roughness: self.plane.roughness,
+            step: self.plane.step,
+            negative_step: self.plane.negative_step,
+            semantic: self.cells.semantic,
+            combined: self.cells.combined,
+            wheel: self.wheel,
+        }
+    }
+}
+
+/// [`compute`] into `out`, whose storage is reused when the grid size is the same; the layers are
+/// bit for bit those of [`compute`].
+pub fn compute_into(
+    elevation: &[f32],
+    rows: usize,
+    cols: usize,
+    resolution: f64,
+    (hard, soft): (Option<&[f32]>, Option<&[f32]>),
+    cfg: &RiskConfig,
+    out: &mut RiskBuffers,
+) -> Result<(), RiskError> {
     cfg.validate()?;
     if !(resolution.is_finite() && resolution > 0.0) {
         return Err(RiskError::Resolution(resolution));
@@ -979,46 +1054,44 @@ pub fn compute(
     if let Some(s) = soft {
         check_len("soft", s.len(), rows, cols)?;
     }
+    (out.rows, out.cols) = (rows, cols);
     if rows * cols == 0 {
-        return Ok(RiskLayers {
+        *out = RiskBuffers {
             rows,
             cols,
-            slope: Vec::new(),
-            curvature: Vec::new(),
-            roughness: Vec::new(),
-            step: Vec::new(),
-            negative_step: Vec::new(),
-            semantic: Vec::new(),
-            combined: Vec::new(),
-            wheel: Vec::new(),
-        });
+            ..RiskBuffers::default()
+        };
+        return Ok(());
     }
     let k = half_width(cfg.normal_radius_m, resolution);
     let ks = half_width(cfg.step_radius_m, resolution);
     let kf = half_width(cfg.footprint_radius_m, resolution);
-    let plane = plane_fit(elevation, (rows, cols), (k, ks), resolution, cfg);
-    let cells = cell_risks(
+    plane_fit(
         elevation,
-        &plane,
         (rows, cols),
-        k,
+        (k, ks),
         resolution,
+        cfg,
+        &mut out.plane,
+    );
+    cell_risks(
+        elevation,
+        &out.plane,
+        (rows, cols),
+        (k, resolution),
         (hard, soft),
         cfg,
+        &mut out.cells,
     );
-    let wheel = wheel_risk(&cells.combined, rows, cols, kf, cvar_factor(cfg.cvar_alpha));
-    Ok(RiskLayers {
+    wheel_risk(
+        &out.cells.combined,
         rows,
         cols,
-        slope: plane.slope,
-        curvature: cells.curvature,
-        roughness: plane.roughness,
-        step: plane.step,
-        negative_step: plane.negative_step,
-        semantic: cells.semantic,
-        combined: cells.combined,
-        wheel,
-    })
+        kf,
+        cvar_factor(cfg.cvar_alpha),
+        &mut out.wheel,
+    );
+    Ok(())
 }
 
 /// [`compute`] on a map's layers: `elevation` by name, optional hard/soft obstacle probability

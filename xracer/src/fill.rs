@@ -14,8 +14,66 @@ use rayon::prelude::*;
 ///
 /// Cost: O(rows x cols): the nearest observed cell in each of the four directions comes from one
 /// sweep per direction, not from a search per cell.
+///
+/// The nearest observed cells are searched outwards from each unknown cell instead (first up to
+/// `max_cells` in all four directions, which settles the cells far from any observation, then up
+/// to the reach): at the short reach of the gap fill that reads a few cells per unknown cell,
+/// where the sweeps wrote four neighbours for every cell of the layer.
 pub fn fill_gaps(data: &mut [f32], rows: usize, cols: usize, max_cells: usize) -> usize {
-    fill_gaps_where(data, rows, cols, max_cells, None)
+    if data.len() != rows * cols || max_cells == 0 || cols == 0 {
+        return 0;
+    }
+    let reach = 3 * max_cells.min(10_000);
+    let near = max_cells.min(reach);
+    let src = data.to_vec();
+    let src = &src[..];
+    data.par_chunks_mut(cols)
+        .enumerate()
+        .map(|(r, out)| {
+            let line = &src[r * cols..(r + 1) * cols];
+            let mut filled = 0;
+            for (c, o) in out.iter_mut().enumerate() {
+                if !line[c].is_nan() {
+                    continue;
+                }
+                let left = |d: usize| line[c - d];
+                let right = |d: usize| line[c + d];
+                let down = |d: usize| src[(r - d) * cols + c];
+                let up = |d: usize| src[(r + d) * cols + c];
+                let lim = [c, cols - 1 - c, r, rows - 1 - r].map(|l| l.min(reach));
+                let mut n = [
+                    first_known(1, near.min(lim[0]), left),
+                    first_known(1, near.min(lim[1]), right),
+                    first_known(1, near.min(lim[2]), down),
+                    first_known(1, near.min(lim[3]), up),
+                ];
+                if n.iter().all(|s| s.1 == 0) {
+                    continue;
+                }
+                // Beyond `max_cells` only where the near part found nothing.
+                let far = n.map(|s| s.1 == 0);
+                if far[0] && near < lim[0] {
+                    n[0] = first_known(near + 1, lim[0], left);
+                }
+                if far[1] && near < lim[1] {
+                    n[1] = first_known(near + 1, lim[1], right);
+                }
+                if far[2] && near < lim[2] {
+                    n[2] = first_known(near + 1, lim[2], down);
+                }
+                if far[3] && near < lim[3] {
+                    n[3] = first_known(near + 1, lim[3], up);
+                }
+                // Left, right, then towards row 0 and away from it: the sweeps' order.
+                let Some(z) = bridge([(n[0], n[1]), (n[2], n[3])], max_cells) else {
+                    continue;
+                };
+                *o = z;
+                filled += 1;
+            }
+            filled
+        })
+        .sum()
 }
 
 /// [`fill_gaps`] restricted to the unknown cells marked in `target` (all when `None`); the
@@ -115,6 +173,19 @@ fn fill_gaps_where(
             },
         )
         .sum()
+}
+
+/// The first observed value `at(d)` for `d` in `from ..= to`, as (value, distance); distance 0
+/// = none.
+#[inline(always)]
+fn first_known(from: usize, to: usize, at: impl Fn(usize) -> f32) -> (f32, u16) {
+    for d in from..=to {
+        let v = at(d);
+        if !v.is_nan() {
+            return (v, d as u16);
+        }
+    }
+    (f32::NAN, 0)
 }
 
 /// The fill value of an unknown cell from its nearest observed cells (value, distance; distance
@@ -548,14 +619,17 @@ mod tests {
                     }
                 })
                 .collect();
-            let (mut a, mut b) = (d.clone(), d.clone());
+            let (mut a, mut b, mut s) = (d.clone(), d.clone(), d.clone());
             let na = fill_gaps(&mut a, rows, cols, max_cells);
             let nb = fill_gaps_reference(&mut b, rows, cols, max_cells);
+            // The sweeps the vegetation bridge uses, on every cell.
+            let ns = fill_gaps_where(&mut s, rows, cols, max_cells, None);
             assert_eq!(na, nb, "{rows}x{cols}");
-            for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+            assert_eq!(ns, nb, "{rows}x{cols}");
+            for (i, ((x, y), z)) in a.iter().zip(&b).zip(&s).enumerate() {
                 assert!(
-                    x.to_bits() == y.to_bits(),
-                    "{rows}x{cols} cell {i}: {x} vs {y}"
+                    x.to_bits() == y.to_bits() && z.to_bits() == y.to_bits(),
+                    "{rows}x{cols} cell {i}: {x} / {z} vs {y}"
                 );
             }
             // Restricted to a target mask: the same values there, nothing elsewhere.

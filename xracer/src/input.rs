@@ -4,6 +4,7 @@
 use std::collections::VecDeque;
 
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use rayon::prelude::*;
 use rr_proto::foxglove::{self, packed_element_field::NumericType};
 
 use crate::XRacerError;
@@ -234,9 +235,12 @@ pub fn decode_point_cloud(cloud: &foxglove::PointCloud) -> Result<DecodedCloud, 
         .as_ref()
         .and_then(rr_proto::timestamp_to_nanos)
         .ok_or_else(|| bad("missing or out-of-range timestamp".into()))?;
+    // Chunks of points in parallel, collected in order: a sweep is a few MB, and reading it on
+    // one core while the other waited was a sizeable part of the points stage.
     let points = cloud
         .data
-        .chunks_exact(stride)
+        .par_chunks_exact(stride)
+        .with_min_len(4096)
         .map(|p| RawPoint {
             position: Point3::new(fx.read(p), fy.read(p), fz.read(p)),
             intensity: fi.map_or(0.0, |f| f.read(p)),

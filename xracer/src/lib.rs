@@ -376,6 +376,8 @@ pub struct XRacer {
     pending: UpdateTimings,
     last_timings: UpdateTimings,
     sequence: u64,
+    /// The risk layers' storage, reused from map to map.
+    risk: gridmap::risk::RiskBuffers,
 }
 
 impl XRacer {
@@ -384,11 +386,12 @@ impl XRacer {
         config.validate()?;
         let cells = config.cells();
         let pad = config.reference_radius_cells() + 2;
-        let map = VoxelMap::new(
+        let mut map = VoxelMap::new(
             config.resolution_m,
             cells + 2 * pad,
             config.decay_half_life_s,
         );
+        map.set_extract_params(extract_params(&config));
         Ok(Self {
             filter: PointFilter::new(&config),
             poses: PoseHistory::new(config.pose_history_s, 0.15),
@@ -403,6 +406,7 @@ impl XRacer {
             pending: UpdateTimings::default(),
             last_timings: UpdateTimings::default(),
             sequence: 0,
+            risk: gridmap::risk::RiskBuffers::default(),
             config,
         })
     }
@@ -739,18 +743,7 @@ impl XRacer {
         let cells = c.cells();
         let (vx, vy) = cell_of(vehicle.translation.x, vehicle.translation.y, res);
         let (ix0, iy0) = (vx - (cells / 2) as i32, vy - (cells / 2) as i32);
-        let params = ExtractParams {
-            occupied_weight: c.occupied_weight as f32,
-            reference_radius_cells: c.reference_radius_cells(),
-            canopy_clearance_m: c.canopy_clearance_m as f32,
-            obstacle_height_m: c.obstacle_height_m as f32,
-            unlabelled_hard: c.unlabelled_hard as f32,
-            reliability_points: c.reliability_points as f32,
-            vegetation_mask: c
-                .vegetation_classes
-                .iter()
-                .fold(0, |m, &k| m | (1u32 << (k as u32).min(31))),
-        };
+        let params = extract_params(c);
         let started = Instant::now();
         let layers = self.map.extract(ix0, iy0, cells, cells, t, &params);
         // Each map prunes one part of the ring, so every column is visited once per
@@ -790,18 +783,18 @@ impl XRacer {
         fill::fill_gaps(&mut filled, cells, cells, fill_cells);
         let fill_ms = ms(started);
         let started = Instant::now();
-        let risk = gridmap::risk::compute(
+        gridmap::risk::compute_into(
             &filled,
             cells,
             cells,
             res,
-            Some(&layers.hard),
-            Some(&layers.soft),
+            (Some(&layers.hard), Some(&layers.soft)),
             &c.risk,
+            &mut self.risk,
         )?;
+        let wheel = self.risk.wheel();
         let risk_ms = ms(started);
-        let hazard: Vec<f32> = risk
-            .wheel
+        let hazard: Vec<f32> = wheel
             .iter()
             .map(|&r| {
                 if r.is_nan() {
@@ -816,9 +809,9 @@ impl XRacer {
         let mut map = GridMap::new(geometry, stamp_ns);
         map.add_layer_data("elevation", LayerKind::Height, filled)?;
         map.add_layer_data("reliability", LayerKind::Scalar, layers.reliability)?;
-        map.add_layer_data("traversability", LayerKind::Scalar, risk.wheel.clone())?;
+        map.add_layer_data("traversability", LayerKind::Scalar, wheel.to_vec())?;
         if c.component_layers {
-            risk.add_to_map(&mut map, "risk")?;
+            self.risk.to_layers().add_to_map(&mut map, "risk")?;
         }
         map.add_layer_data("observation_count", LayerKind::Scalar, layers.count)?;
         map.add_layer_data("hazard", LayerKind::Scalar, hazard)?;
@@ -865,6 +858,22 @@ impl Rigid {
     #[inline]
     fn depth(&self, p: &Point3<f64>) -> f64 {
         self.r[(2, 0)] * p.x + self.r[(2, 1)] * p.y + self.r[(2, 2)] * p.z + self.t.z
+    }
+}
+
+/// The column extraction's parameters of a configuration.
+fn extract_params(c: &XRacerConfig) -> ExtractParams {
+    ExtractParams {
+        occupied_weight: c.occupied_weight as f32,
+        reference_radius_cells: c.reference_radius_cells(),
+        canopy_clearance_m: c.canopy_clearance_m as f32,
+        obstacle_height_m: c.obstacle_height_m as f32,
+        unlabelled_hard: c.unlabelled_hard as f32,
+        reliability_points: c.reliability_points as f32,
+        vegetation_mask: c
+            .vegetation_classes
+            .iter()
+            .fold(0, |m, &k| m | (1u32 << (k as u32).min(31))),
     }
 }
 

@@ -237,6 +237,9 @@ pub struct VoxelMap {
     half_life_s: f32,
     hard: [f32; NUM_CLASSES],
     soft: [f32; NUM_CLASSES],
+    /// The extraction's parameters, when known: the integration then refreshes the surface cache
+    /// of the columns it writes while they are in cache (see [`VoxelMap::set_extract_params`]).
+    eager: Option<ExtractParams>,
 }
 
 impl VoxelMap {
@@ -260,7 +263,18 @@ impl VoxelMap {
             half_life_s: half_life_s.max(1e-3) as f32,
             hard,
             soft,
+            eager: None,
         }
+    }
+
+    /// Tells the map the parameters its extractions use, so that [`VoxelMap::integrate`]
+    /// recomputes the surface cache of each column it writes right away: the column is in cache
+    /// then, where the extraction found most of the tens of thousands of changed columns per map
+    /// in main memory. An entry made at integration time is the one the extraction would make
+    /// (the lowest occupied voxel only changes by new points, which refresh it again, or by
+    /// decay, which [`SurfaceCache::evaluate`] checks), so the maps are the same to the bit.
+    pub(crate) fn set_extract_params(&mut self, p: ExtractParams) {
+        self.eager = Some(p);
     }
 
     /// Side of the ring buffer, columns.
@@ -316,13 +330,19 @@ impl VoxelMap {
         }
         let half_life = self.half_life_s;
         let (hard_c, soft_c) = (&self.hard, &self.soft);
+        let eager = self.eager;
+        let res = self.resolution as f32;
         self.columns
             .par_chunks_mut(n)
             .zip(self.surfaces.par_chunks_mut(n))
             .enumerate()
-            .for_each(|(r, (row, cached))| {
+            .for_each_init(Vec::new, |touched, (r, (row, cached))| {
+                touched.clear();
                 for p in &sorted[starts[r]..starts[r + 1]] {
                     let slot = p.ix.rem_euclid(n as i32) as usize;
+                    if cached[slot].state != CacheState::Stale {
+                        touched.push(slot);
+                    }
                     cached[slot].state = CacheState::Stale;
                     let col = &mut row[slot];
                     if col.key != Some((p.ix, p.iy)) {
@@ -366,6 +386,14 @@ impl VoxelMap {
                         v.labelled += 1.0;
                         v.hard += hard_c[k];
                         v.soft += soft_c[k];
+                    }
+                }
+                if let Some(ep) = &eager {
+                    for &slot in touched.iter() {
+                        let col = &row[slot];
+                        if let Some(key) = col.key {
+                            cached[slot] = SurfaceCache::of(Some(col), key, t, half_life, ep, res);
+                        }
                     }
                 }
             });
@@ -488,6 +516,7 @@ impl VoxelMap {
         // Pass 2: the ground reference, the lowest surface within the reference radius; voxels
         // more than the canopy clearance above it are overhang (canopy) and ignored.
         let reference = min_filter(&lowest, rows, cols, p.reference_radius_cells);
+
         // Pass 3: elevation, obstacle evidence, counts.
         let n = rows * cols;
         let mut out = ColumnLayers {
@@ -759,29 +788,36 @@ fn surface(
 }
 
 /// Separable min filter over a square window of half-width `radius` cells, ignoring NaN (a
-/// window with no known cell gives NaN). Unknown cells enter as +∞, so the inner loops are plain
-/// branch-free minima the compiler vectorises.
+/// window with no known cell gives NaN). Unknown cells enter as +∞, each row padded by `radius`
+/// of them on both sides, so every window is a full slice and both passes are plain
+/// branch-free minima of shifted rows that the compiler vectorises (the horizontal pass folded
+/// each window cell by cell with NaN-aware `f32::min` and cost as much as pass 1 of the
+/// extraction). The minimum is exact, so the order of the taps does not matter.
 fn min_filter(data: &[f32], rows: usize, cols: usize, radius: usize) -> Vec<f32> {
-    let src: Vec<f32> = data
-        .iter()
-        .map(|&v| if v.is_nan() { f32::INFINITY } else { v })
-        .collect();
     let mut tmp = vec![f32::INFINITY; rows * cols];
     tmp.par_chunks_mut(cols)
-        .zip(src.par_chunks(cols))
-        .for_each(|(out, row)| {
-            for (c, o) in out.iter_mut().enumerate() {
-                let (lo, hi) = (c.saturating_sub(radius), (c + radius).min(cols - 1));
-                *o = row[lo..=hi].iter().copied().fold(f32::INFINITY, f32::min);
-            }
-        });
+        .zip(data.par_chunks(cols))
+        .for_each_init(
+            || vec![f32::INFINITY; cols + 2 * radius],
+            |padded, (out, row)| {
+                for (p, &v) in padded[radius..radius + cols].iter_mut().zip(row) {
+                    *p = if v.is_nan() { f32::INFINITY } else { v };
+                }
+                out.copy_from_slice(&padded[..cols]);
+                for d in 1..=2 * radius {
+                    for (o, &v) in out.iter_mut().zip(&padded[d..d + cols]) {
+                        *o = if v < *o { v } else { *o };
+                    }
+                }
+            },
+        );
     let mut out = vec![f32::INFINITY; rows * cols];
     out.par_chunks_mut(cols).enumerate().for_each(|(r, o)| {
         let (lo, hi) = (r.saturating_sub(radius), (r + radius).min(rows - 1));
         for rr in lo..=hi {
             let line = &tmp[rr * cols..(rr + 1) * cols];
             for (a, &b) in o.iter_mut().zip(line) {
-                *a = a.min(b);
+                *a = if b < *a { b } else { *a };
             }
         }
         for v in o.iter_mut() {
@@ -833,6 +869,9 @@ mod tests {
         // A short half-life, so lowest voxels decay below the occupancy weight between maps.
         let mut m = VoxelMap::new(0.2, side, 0.3);
         let p = params();
+        // The same map with the cache refreshed at integration time: the same maps to the bit.
+        let mut eager = VoxelMap::new(0.2, side, 0.3);
+        eager.set_extract_params(p);
         let (mut checked, mut merged) = (0, 0);
         for step in 0..60 {
             let t = step as f32 * 0.1;
@@ -845,10 +884,27 @@ mod tests {
                 })
                 .collect();
             m.integrate(&points, t);
+            eager.integrate(&points, t);
             if step % 7 == 6 {
                 m.prune(t, 0.2, 5, 5);
+                eager.prune(t, 0.2, 5, 5);
             }
             let out = m.extract(0, 0, 10, 10, t, &p);
+            let out_eager = eager.extract(0, 0, 10, 10, t, &p);
+            for (layer, (a, b)) in [
+                (&out.elevation, &out_eager.elevation),
+                (&out.hard, &out_eager.hard),
+                (&out.soft, &out_eager.soft),
+                (&out.count, &out_eager.count),
+                (&out.reliability, &out_eager.reliability),
+                (&out.vegetation, &out_eager.vegetation),
+            ]
+            .iter()
+            .enumerate()
+            {
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(a), bits(b), "step {step} layer {layer}");
+            }
             for r in 0..10 {
                 for c in 0..10 {
                     let col = &m.columns[r * side + c];
@@ -911,6 +967,65 @@ mod tests {
         assert_eq!(order, [1, 2, 3]);
         vv.clear();
         assert_eq!(vv.len(), 0);
+    }
+
+    /// The previous min filter (windows folded cell by cell): the rewrite must match it.
+    fn min_filter_reference(data: &[f32], rows: usize, cols: usize, radius: usize) -> Vec<f32> {
+        let src: Vec<f32> = data
+            .iter()
+            .map(|&v| if v.is_nan() { f32::INFINITY } else { v })
+            .collect();
+        let mut out = vec![f32::NAN; rows * cols];
+        for r in 0..rows {
+            for c in 0..cols {
+                let mut m = f32::INFINITY;
+                for rr in r.saturating_sub(radius)..=(r + radius).min(rows - 1) {
+                    let (lo, hi) = (c.saturating_sub(radius), (c + radius).min(cols - 1));
+                    m = src[rr * cols + lo..=rr * cols + hi]
+                        .iter()
+                        .copied()
+                        .fold(m, f32::min);
+                }
+                if m != f32::INFINITY {
+                    out[r * cols + c] = m;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn min_filter_matches_the_reference_bit_for_bit() {
+        let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            rng
+        };
+        for &(rows, cols, radius) in &[(1, 1, 1), (7, 30, 5), (40, 9, 2), (33, 57, 5), (5, 5, 9)] {
+            let d: Vec<f32> = (0..rows * cols)
+                .map(|_| {
+                    let v = next();
+                    if v % 4 == 0 {
+                        (v >> 40) as f32 * 1e-4 - 50.0
+                    } else {
+                        f32::NAN
+                    }
+                })
+                .collect();
+            let (a, b) = (
+                min_filter(&d, rows, cols, radius),
+                min_filter_reference(&d, rows, cols, radius),
+            );
+            for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+                assert_eq!(
+                    x.to_bits(),
+                    y.to_bits(),
+                    "{rows}x{cols} r {radius} cell {i}"
+                );
+            }
+        }
     }
 
     #[test]
