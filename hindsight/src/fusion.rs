@@ -15,7 +15,10 @@ use serde::Serialize;
 
 use crate::cut;
 use crate::lattice::{CellRect, Lattice};
-use crate::patch::{FusedPatch, FusionRules, MapView, Piece};
+use crate::patch::{
+    FusedPatch, FusionRules, MapView, Piece, TRANSIENT_FREE_AFTER, TRANSIENT_FREE_BEFORE,
+    TransientRules,
+};
 
 /// Name of the elevation layer, in X-Racer's maps and in the labels (a height layer).
 pub const ELEVATION: &str = "elevation";
@@ -181,6 +184,16 @@ pub struct HindsightConfig {
     pub max_sample_yaw_offset_rad: f64,
     /// Whether windows cut by the start or end of the drive still give (flagged) labels.
     pub allow_truncated_windows: bool,
+    /// The transient-obstacle filter (off by default, as the paper): a cell whose label would be
+    /// an obstacle but that was seen free both before and after its first obstacle measurement
+    /// in the window is labelled with its latest free measurement instead. Moving obstacles
+    /// (the paper's Section IV-E failure case: a following vehicle) otherwise leave ghosts.
+    pub transient_filter: bool,
+    /// A reliable traversability below this is "free" for the filter.
+    pub transient_free_max: f32,
+    /// A reliable traversability at least this is an "obstacle" for the filter, and a label at
+    /// least this is what it may replace (default: gridmap's fatal risk value, 0.7).
+    pub transient_obstacle_min: f32,
 }
 
 impl Default for HindsightConfig {
@@ -211,6 +224,9 @@ impl HindsightConfig {
             max_sample_pose_offset_m: Some(1.0),
             max_sample_yaw_offset_rad: 0.2,
             allow_truncated_windows: true,
+            transient_filter: false,
+            transient_free_max: 0.3,
+            transient_obstacle_min: gridmap::risk::RiskConfig::default().fatal_risk as f32,
         }
     }
 
@@ -248,6 +264,13 @@ impl HindsightConfig {
         {
             return bad("elevation_min_reliability must be finite".into());
         }
+        // Checked even with the filter off, so that turning it on cannot meet a bad value.
+        let (free, obstacle) = (self.transient_free_max, self.transient_obstacle_min);
+        if !(free.is_finite() && obstacle.is_finite() && 0.0 < free && free <= obstacle) {
+            return bad(format!(
+                "transient_free_max {free} and transient_obstacle_min {obstacle} must be finite with 0 < free_max <= obstacle_min (a measurement cannot be free and an obstacle)"
+            ));
+        }
         for (name, v) in [
             ("max_speed_mps", self.max_speed_mps),
             ("max_yaw_rate_rps", self.max_yaw_rate_rps),
@@ -281,6 +304,10 @@ impl HindsightConfig {
         FusionRules {
             traversability_min_reliability: self.confidence_threshold,
             elevation_min_reliability: self.elevation_min_reliability,
+            transient: self.transient_filter.then_some(TransientRules {
+                free_max: self.transient_free_max,
+                obstacle_min: self.transient_obstacle_min,
+            }),
         }
     }
 
@@ -349,6 +376,8 @@ pub struct HindsightLabel {
     pub truncated_past: bool,
     /// The window reaches after the drive's last map.
     pub truncated_future: bool,
+    /// Footprint cells the transient-obstacle filter relabelled (0 with the filter off).
+    pub transient_cells: usize,
 }
 
 /// Why a sample got no label.
@@ -445,6 +474,8 @@ pub struct FusionStats {
     pub truncated_labels: u64,
     /// Samples skipped, by reason kind.
     pub samples_skipped: BTreeMap<&'static str, u64>,
+    /// Footprint cells the transient-obstacle filter relabelled, summed over the labels.
+    pub transient_cells: u64,
     /// Bytes held by pre-fused blocks now.
     pub live_bytes: usize,
     /// Most bytes ever held by pre-fused blocks.
@@ -493,6 +524,7 @@ impl HindsightFusion {
     /// A fusion for one drive.
     pub fn new(config: HindsightConfig) -> Result<Self, HindsightError> {
         config.validate()?;
+        let scratch = FusedPatch::empty_with(FusedPatch::default().rect, config.transient_filter);
         Ok(Self {
             rules: config.rules(),
             config,
@@ -509,7 +541,7 @@ impl HindsightFusion {
             poses: VecDeque::new(),
             ready: VecDeque::new(),
             stats: FusionStats::default(),
-            scratch: FusedPatch::default(),
+            scratch,
             finished: false,
         })
     }
@@ -646,9 +678,10 @@ impl HindsightFusion {
             self.close_open_superblock();
         }
         let margin = growth_margin(&rect);
-        let (_, patch) = self
-            .open_block
-            .get_or_insert_with(|| (block, FusedPatch::empty(rect.expanded(margin))));
+        let (_, patch) = self.open_block.get_or_insert_with(|| {
+            let keep = self.rules.transient.is_some();
+            (block, FusedPatch::empty_with(rect.expanded(margin), keep))
+        });
         patch.ensure_covers(&rect, margin);
         patch.accumulate_map(view, self.rules);
         self.first_map_ns.get_or_insert(stamp);
@@ -745,6 +778,7 @@ impl HindsightFusion {
         match &outcome {
             LabelOutcome::Labelled(l) => {
                 self.stats.labels += 1;
+                self.stats.transient_cells += l.transient_cells as u64;
                 if l.truncated_past || l.truncated_future {
                     self.stats.truncated_labels += 1;
                 }
@@ -900,9 +934,10 @@ impl HindsightFusion {
                 self.close_open_superblock();
             }
             let margin = growth_margin(&patch.rect);
-            let (_, sb) = self
-                .open_superblock
-                .get_or_insert_with(|| (k, FusedPatch::empty(patch.rect.expanded(margin))));
+            let keep = patch.keeps_transient;
+            let (_, sb) = self.open_superblock.get_or_insert_with(|| {
+                (k, FusedPatch::empty_with(patch.rect.expanded(margin), keep))
+            });
             sb.ensure_covers(&patch.rect, margin);
             sb.accumulate(&[Piece::Patch(&patch)]);
         }
@@ -1008,6 +1043,11 @@ fn fuse_and_cut(
             *t = 0.0;
         }
     }
+    let transient_cells = if config.transient_filter {
+        transient_relabel(config, acc)
+    } else {
+        0
+    };
     let (elevation, reliability, traversability) =
         (&acc.elevation, &acc.reliability, &acc.traversability);
     // The fused grid's origin is at height 0 (odometry heights); cutting it into the sample
@@ -1050,7 +1090,38 @@ fn fuse_and_cut(
         maps_fused: maps,
         truncated_past: false,
         truncated_future: false,
+        transient_cells,
     })
+}
+
+/// The transient-obstacle filter on a fused footprint; returns the cells relabelled.
+///
+/// With "latest wins", a label is an obstacle exactly when the cell's latest reliable
+/// measurement is one, so no free measurement can follow the *last* obstacle: "seen free after
+/// the obstacle" can only mean after the *first* obstacle measurement in the window. The rule
+/// therefore reads: free → obstacle → free → … → obstacle (label) is a moving obstacle that
+/// passed (a following vehicle, or X-Racer's decaying voxels trailing behind it, paper Section
+/// IV-E) and gets the latest free measurement; a cell seen only as an obstacle, or free and then
+/// an obstacle for good (something that arrived and stayed), keeps its obstacle label. Cells
+/// never seen free before their first obstacle are also kept: a static hazard first seen from
+/// afar as an obstacle and later mis-measured once as free must not vanish.
+fn transient_relabel(config: &HindsightConfig, acc: &mut FusedPatch) -> usize {
+    const BOTH: u8 = TRANSIENT_FREE_BEFORE | TRANSIENT_FREE_AFTER;
+    let obstacle = config.transient_obstacle_min;
+    let mut relabelled = 0;
+    for ((t, &flags), &free) in acc
+        .traversability
+        .iter_mut()
+        .zip(&acc.transient)
+        .zip(&acc.latest_free)
+    {
+        // "Both" implies an obstacle was seen (the after bit needs one) and a free value exists.
+        if *t >= obstacle && flags & BOTH == BOTH && !free.is_nan() {
+            *t = free;
+            relabelled += 1;
+        }
+    }
+    relabelled
 }
 
 /// Reference implementation of Algorithm 1 for tests: fuses every map of the sample's window
@@ -1080,7 +1151,7 @@ pub fn naive_label(
         pieces.push(Piece::Map(map_view(m, rect)?, rules));
     }
     let footprint = config.footprint(&lattice, sample.pose);
-    let mut acc = FusedPatch::empty(footprint);
+    let mut acc = FusedPatch::empty_with(footprint, config.transient_filter);
     let label = fuse_and_cut(config, &lattice, footprint, &pieces, sample, &mut acc)?;
     Ok(Some(HindsightLabel {
         window_start_ns: start,
@@ -1366,7 +1437,9 @@ mod tests {
             .collect()
     }
 
-    fn streaming_matches_naive(config: HindsightConfig) {
+    /// Runs the circle drive through the streaming fusion and checks every label against
+    /// [`naive_label`] bit for bit; returns the cells the transient filter relabelled.
+    fn streaming_matches_naive(config: HindsightConfig) -> u64 {
         let drive = circle_drive(30.0, 20, 0.5);
         let mut fusion = HindsightFusion::new(config.clone()).unwrap();
         let mut samples = Vec::new();
@@ -1407,8 +1480,10 @@ mod tests {
                     s.stamp_ns
                 );
             }
+            assert_eq!(l.transient_cells, n.transient_cells, "at {}", s.stamp_ns);
         }
         assert!(fusion.stats().labels as usize == samples.len());
+        fusion.stats().transient_cells
     }
 
     #[test]
@@ -1436,6 +1511,172 @@ mod tests {
             output_resolution_m: 0.3,
             ..config
         });
+    }
+
+    #[test]
+    fn transient_filter_matches_naive_across_blocks_and_superblocks() {
+        // The circle drive's traversability is uniform in [0, 1] with reliabilities 0 .. 1, so
+        // many cells go free -> obstacle -> free -> obstacle: the filter is exercised, and the
+        // block and superblock folds of its summary must equal the map-by-map reference.
+        let config = HindsightConfig {
+            output_rows: 16,
+            output_cols: 12,
+            output_resolution_m: 0.5,
+            transient_filter: true,
+            ..small_config()
+        };
+        let relabelled = streaming_matches_naive(config.clone());
+        assert!(relabelled > 1000, "{relabelled} cells relabelled");
+        let relabelled = streaming_matches_naive(HindsightConfig {
+            superblock_blocks: 1,
+            interpolation: Interpolation::Bilinear,
+            transient_free_max: 0.5,
+            transient_obstacle_min: 0.5,
+            ..config.clone()
+        });
+        assert!(relabelled > 1000, "{relabelled} cells relabelled");
+        let relabelled = streaming_matches_naive(HindsightConfig {
+            past_ns: 2 * S,
+            future_ns: 1500 * MS,
+            block_ns: 700 * MS,
+            superblock_blocks: 4,
+            output_resolution_m: 0.3,
+            ..config
+        });
+        assert!(relabelled > 100, "{relabelled} cells relabelled");
+    }
+
+    /// One 6 x 6 map at 1 m around the origin whose cells `(col, 0)` for `col` in `-3 .. 3`
+    /// take the `(reliability, traversability)` of `cells[col + 3]`; the rest is unknown.
+    fn row_map(stamp_ns: u64, cells: [(f32, f32); 6]) -> GridMap {
+        lattice_map(stamp_ns, (0, 0), 6, 1.0, 0.0, |col, row| {
+            if row == 0 {
+                let (r, t) = cells[(col + 3) as usize];
+                (0.0, r, t)
+            } else {
+                (f32::NAN, f32::NAN, f32::NAN)
+            }
+        })
+    }
+
+    #[test]
+    fn transient_filter_on_hand_made_sequences() {
+        // Six cells, six maps 1.3 s apart (blocks 0, 1, 2, 3, 5, 6 of 1 s; superblocks 0, 0, 0,
+        // 1, 1, 2 of 3 blocks: the block and superblock folds are exercised):
+        //   0: free .1, obstacle .9, free .2, obstacle .9  -> ghost: .2 with the filter
+        //   1: free .1, obstacle .9, free .2               -> latest wins already: .2
+        //   2: obstacle .9 only                            -> stays .9
+        //   3: free .1, obstacle .8, obstacle .9           -> never free after: stays .9
+        //   4: obstacle .9, free .1, obstacle .9           -> never free before: stays .9
+        //   5: free .1, obstacle .9, free .2 (unreliable), obstacle .9, medium .5 (reliable
+        //      but not free), obstacle .95                 -> no reliable free after: stays .95
+        const U: (f32, f32) = (f32::NAN, f32::NAN);
+        let seq: [[(f32, f32); 6]; 6] = [
+            [
+                (0.9, 0.1),
+                (0.9, 0.1),
+                (0.9, 0.9),
+                (0.9, 0.1),
+                (0.9, 0.9),
+                (0.9, 0.1),
+            ],
+            [
+                (0.9, 0.9),
+                (0.9, 0.9),
+                U,
+                (0.9, 0.8),
+                (0.9, 0.1),
+                (0.9, 0.9),
+            ],
+            [
+                (0.9, 0.2),
+                (0.9, 0.2),
+                U,
+                (0.9, 0.9),
+                (0.9, 0.9),
+                (0.2, 0.2),
+            ],
+            [(0.9, 0.9), U, U, U, U, (0.9, 0.9)],
+            [U, U, U, U, U, (0.9, 0.5)],
+            [U, U, U, U, U, (0.9, 0.95)],
+        ];
+        let maps: Vec<GridMap> = seq
+            .iter()
+            .enumerate()
+            .map(|(k, cells)| row_map(EPOCH_NS + k as u64 * 1300 * MS, *cells))
+            .collect();
+        let sample = SampleRequest {
+            stamp_ns: EPOCH_NS + 3 * S,
+            pose: PlanarPose::new(0.0, 0.0, 0.0, 0.0),
+        };
+        let run = |filter: bool| {
+            let config = HindsightConfig {
+                output_rows: 6,
+                output_cols: 6,
+                transient_filter: filter,
+                ..small_config()
+            };
+            let mut f = HindsightFusion::new(config.clone()).unwrap();
+            f.request(sample).unwrap();
+            for m in &maps {
+                f.push_map(m, PlanarPose::new(0.0, 0.0, 0.0, 0.0)).unwrap();
+            }
+            f.finish().unwrap();
+            let l = labelled(&labels(&mut f)[0]).clone();
+            let all: Vec<&GridMap> = maps.iter().collect();
+            let n = naive_label(&config, &all, sample).unwrap().unwrap();
+            assert_eq!(bits(&l.map, TRAVERSABILITY), bits(&n.map, TRAVERSABILITY));
+            assert_eq!(f.stats().transient_cells, l.transient_cells as u64);
+            // Lattice cell (col, 0) is output cell (3, col + 3).
+            let t: Vec<f32> = (0..6)
+                .map(|c| l.map.get(TRAVERSABILITY, 3, c).unwrap())
+                .collect();
+            (t, l.transient_cells)
+        };
+        let (off, off_cells) = run(false);
+        let (on, on_cells) = run(true);
+        assert_eq!(off, vec![0.9, 0.2, 0.9, 0.9, 0.9, 0.95]);
+        assert_eq!(on, vec![0.2, 0.2, 0.9, 0.9, 0.9, 0.95]);
+        assert_eq!((off_cells, on_cells), (0, 1));
+    }
+
+    #[test]
+    fn transient_filter_off_changes_nothing_and_on_keeps_static_scenes() {
+        // A static scene (every map the same, obstacles included): the filter finds no moving
+        // obstacle, so on and off give the same bits; off is the plain Algorithm 1 (the other
+        // tests check it against the direct computation).
+        let maps: Vec<GridMap> = (0..40u64)
+            .map(|k| {
+                lattice_map(EPOCH_NS + k * 100 * MS, (0, 0), 8, 1.0, 0.0, |c, r| {
+                    let h = hash(c, r, 0);
+                    (0.1, 0.9, (h % 10) as f32 * 0.1)
+                })
+            })
+            .collect();
+        let sample = SampleRequest {
+            stamp_ns: EPOCH_NS + 2 * S,
+            pose: PlanarPose::new(0.0, 0.0, 0.0, 0.0),
+        };
+        let mut out = Vec::new();
+        for filter in [false, true] {
+            let config = HindsightConfig {
+                output_rows: 8,
+                output_cols: 8,
+                transient_filter: filter,
+                ..small_config()
+            };
+            let mut f = HindsightFusion::new(config).unwrap();
+            f.request(sample).unwrap();
+            for m in &maps {
+                f.push_map(m, PlanarPose::new(0.0, 0.0, 0.0, 0.0)).unwrap();
+            }
+            f.finish().unwrap();
+            let l = labelled(&labels(&mut f)[0]).clone();
+            assert_eq!(l.transient_cells, 0);
+            out.push([ELEVATION, RELIABILITY, TRAVERSABILITY].map(|n| bits(&l.map, n)));
+        }
+        assert_eq!(out[0], out[1]);
+        assert!(out[0][2].iter().any(|&b| f32::from_bits(b) >= 0.7));
     }
 
     #[test]
@@ -1602,6 +1843,19 @@ mod tests {
             },
             HindsightConfig {
                 max_sample_pose_offset_m: Some(f64::NAN),
+                ..c.clone()
+            },
+            HindsightConfig {
+                transient_free_max: 0.8,
+                ..c.clone()
+            },
+            HindsightConfig {
+                transient_free_max: 0.0,
+                ..c.clone()
+            },
+            HindsightConfig {
+                transient_obstacle_min: f32::NAN,
+                transient_filter: true,
                 ..c.clone()
             },
         ] {

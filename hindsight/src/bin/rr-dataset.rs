@@ -57,6 +57,11 @@ enum Command {
         /// against the truth; the truth is recorded at `truth.rate_hz`).
         #[arg(long)]
         truth_only: bool,
+        /// Label with the transient-obstacle filter: cells seen free both before and after an
+        /// obstacle first appeared are not labelled as obstacles (moving vehicles leave no
+        /// ghosts; see hindsight/README.md, "Transient obstacles").
+        #[arg(long)]
+        transient_filter: bool,
     },
     /// List the snapshots of a store.
     List {
@@ -116,6 +121,7 @@ fn main() -> Result<()> {
             shard_samples,
             weight_bins,
             truth_only,
+            transient_filter,
         } => {
             if !xracer.is_empty() && xracer.len() != drives.len() {
                 bail!(
@@ -132,6 +138,7 @@ fn main() -> Result<()> {
             config.shard_samples = shard_samples;
             config.weight_bins = weight_bins;
             config.truth_only = truth_only;
+            config.hindsight.transient_filter = transient_filter;
             config.split = match split.as_str() {
                 "trajectory" => {
                     if !test_worlds.is_empty() {

@@ -104,8 +104,8 @@ impl BuildConfig {
         BuildSettings {
             preset: self.preset.clone(),
             min_travel_m: self.min_travel_m,
-            window_past_s: h.past_ns as f64 * 1e-9,
-            window_future_s: h.future_ns as f64 * 1e-9,
+            window_past_s: h.past_ns as f64 / 1e9,
+            window_future_s: h.future_ns as f64 / 1e9,
             confidence_threshold: h.confidence_threshold,
             rows: h.output_rows,
             cols: h.output_cols,
@@ -113,6 +113,7 @@ impl BuildConfig {
             shard_samples: self.shard_samples,
             weight_bins: self.weight_bins,
             truth_only: self.truth_only,
+            transient_filter: h.transient_filter,
         }
     }
 

@@ -134,6 +134,16 @@ pub struct BuildSettings {
     pub weight_bins: usize,
     /// Only frames with a simulator truth map were sampled.
     pub truth_only: bool,
+    /// The labels were made with the transient-obstacle filter (`HindsightConfig`'s
+    /// `transient_filter`). Left out of the JSON when off, so that the ids of snapshots built
+    /// without it stay what they were, and read as off from manifests that predate it.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub transient_filter: bool,
+}
+
+/// Serde helper: leaves a false flag out of a manifest.
+fn is_false(v: &bool) -> bool {
+    !*v
 }
 
 /// A snapshot's manifest.
