@@ -754,11 +754,12 @@ pub fn render_camera<S: Scene + ?Sized>(
         width: w,
         height: h,
     };
+    let seg_frame = config.segmentation.frame(&seg_stream, w, h);
     let mut labels = vec![0u8; w * h];
     labels
         .par_chunks_mut(w.max(1))
         .enumerate()
-        .for_each(|(y, row)| config.segmentation.apply_row(&seg_stream, &truth, y, row));
+        .for_each(|(y, row)| config.segmentation.apply_row(&seg_frame, &truth, y, row));
 
     CameraFrame {
         camera: camera.name.clone(),

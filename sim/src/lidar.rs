@@ -573,16 +573,19 @@ fn dust_along(regions: &[(BodyBox, f64)], o: &Point3<f64>, d: &Vector3<f64>, t_e
 }
 
 /// Per-beam constants of one LiDAR, the same every sweep: LiDAR-frame direction, time since
-/// the sweep start and base-frame direction, indexed `column * lasers + laser`.
+/// the sweep start, base-frame direction and the hit on the ego body (fixed in the base frame,
+/// so the same every sweep too), indexed `column * lasers + laser`.
 struct BeamTable {
     d_lidar: Vec<Vector3<f64>>,
     t: Vec<f64>,
     d_base: Vec<Vector3<f64>>,
+    body_hit: Vec<Option<(f64, Vector3<f64>)>>,
 }
 
-/// Beam tables of recently scanned LiDARs, keyed by model and mounting: recomputing the four
-/// trigonometric calls and the rotation per beam every sweep cost about a tenth of a sweep.
-type BeamCache = Vec<(LidarModel, Isometry3<f64>, Arc<BeamTable>)>;
+/// Beam tables of recently scanned LiDARs, keyed by model, mounting and body: recomputing the
+/// four trigonometric calls and the rotation per beam every sweep cost about a tenth of a
+/// sweep, and the body's six slab tests per beam a few per cent more.
+type BeamCache = Vec<(LidarModel, Isometry3<f64>, VehicleBody, Arc<BeamTable>)>;
 
 /// Process-wide [`BeamCache`]; a handful of entries (one rig has three LiDARs).
 static BEAM_TABLES: Mutex<BeamCache> = Mutex::new(Vec::new());
@@ -624,13 +627,14 @@ impl Lidar {
         )
     }
 
-    /// The beam table of this LiDAR, from the cache or computed with [`Self::beam`].
-    fn beam_table(&self) -> Arc<BeamTable> {
+    /// The beam table of this LiDAR with `body`, from the cache or computed with
+    /// [`Self::beam`].
+    fn beam_table(&self, body: &VehicleBody) -> Arc<BeamTable> {
         let hit = |cache: &BeamCache| {
             cache
                 .iter()
-                .find(|(m, e, _)| *m == self.model && *e == self.extrinsics)
-                .map(|(_, _, t)| t.clone())
+                .find(|(m, e, b, _)| *m == self.model && *e == self.extrinsics && b == body)
+                .map(|(_, _, _, t)| t.clone())
         };
         if let Some(t) = hit(&BEAM_TABLES.lock().unwrap_or_else(PoisonError::into_inner)) {
             return t;
@@ -640,13 +644,17 @@ impl Lidar {
             d_lidar: Vec::with_capacity(columns * lasers),
             t: Vec::with_capacity(columns * lasers),
             d_base: Vec::with_capacity(columns * lasers),
+            body_hit: Vec::with_capacity(columns * lasers),
         };
+        let sensor_origin = Point3::from(self.extrinsics.translation.vector);
         for c in 0..columns {
             for laser in 0..lasers {
                 let (d, t) = self.beam(c, laser);
+                let d_base = self.extrinsics.rotation * d;
                 table.d_lidar.push(d);
                 table.t.push(t);
-                table.d_base.push(self.extrinsics.rotation * d);
+                table.d_base.push(d_base);
+                table.body_hit.push(body.hit(&sensor_origin, &d_base));
             }
         }
         let table = Arc::new(table);
@@ -654,7 +662,12 @@ impl Lidar {
         if cache.len() >= BEAM_CACHE_ENTRIES {
             cache.remove(0);
         }
-        cache.push((self.model.clone(), self.extrinsics, table.clone()));
+        cache.push((
+            self.model.clone(),
+            self.extrinsics,
+            body.clone(),
+            table.clone(),
+        ));
         table
     }
 
@@ -686,7 +699,7 @@ impl Lidar {
         let stream = Stream::new(env.seed, name_id(&self.name), time.index);
         let sensor_origin = Point3::from(self.extrinsics.translation.vector);
         let origins: Vec<Point3<f64>> = poses.iter().map(|pose| pose * sensor_origin).collect();
-        let beams = self.beam_table();
+        let beams = self.beam_table(&env.body);
 
         let fire = |c: usize, laser: usize| -> Option<LidarPoint> {
             let k = c * lasers + laser;
@@ -702,7 +715,7 @@ impl Lidar {
                     let cos = h.normal.dot(&ray.dir).abs();
                     (h.t, cos, h.material.reflectivity, h.material.class)
                 });
-            if let Some((tb, n)) = env.body.hit(&sensor_origin, &d_base)
+            if let Some((tb, n)) = beams.body_hit[k]
                 && tb <= m.max_range_m
                 && hit.is_none_or(|h| tb < h.0)
             {

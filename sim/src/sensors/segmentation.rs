@@ -101,7 +101,6 @@ pub(crate) struct TruthImage<'a> {
     pub(crate) height: usize,
 }
 
-/// 16 bits of `g` from bit `shift` as a fraction in [0, 1).
 /// `x.floor()` for `0 <= x < 2^31`, inline: the baseline x86-64 target calls libm's `floorf`,
 /// several times per pixel here.
 #[inline(always)]
@@ -124,6 +123,7 @@ fn round_f32(v: f32) -> f32 {
     }
 }
 
+/// 16 bits of `g` from bit `shift` as a fraction in [0, 1).
 fn frac(g: u64, shift: u32) -> f32 {
     ((g >> shift) & 0xFFFF) as f32 / 65_536.0
 }
@@ -144,25 +144,33 @@ struct Disc {
     g: u64,
 }
 
-/// Random discs on a lattice of `cell` pixels over a band of lattice rows, drawn once per image
-/// row instead of once per pixel (each pixel tests the nine cells around it, and neighbouring
-/// pixels share them).
+/// Random discs on a lattice of `cell` pixels covering a whole image, drawn once per image (each
+/// pixel tests the nine cells around it, and neighbouring pixels and rows share them).
 struct DiscBand {
     cell: f32,
     nx0: i64,
     ny0: i64,
     cols: usize,
     discs: Vec<Disc>,
+    /// The largest `p` [`Self::at`] may use the `present` list for.
+    p_max: f64,
+    /// Per lattice row (from `ny0`), the range of `present` holding that row's discs.
+    row_start: Vec<usize>,
+    /// `(nx, disc)` of every disc with `u < p_max`, in row-major cell order: at a few per cent
+    /// presence, a pixel then tests a handful of discs instead of loading nine cells.
+    present: Vec<(i64, Disc)>,
 }
 
 impl DiscBand {
-    /// Discs of every cell a pixel with `x` in `0..width` and `y` in `y_lo..=y_hi` can reach.
+    /// Discs of every cell a pixel with `x` in `0..width` and `y` in `y_lo..=y_hi` can reach;
+    /// `p_max` bounds the presence probability most lookups will ask for.
     fn new(
         stream: &Stream,
         cell: f32,
         purpose: u64,
         width: usize,
         (y_lo, y_hi): (f32, f32),
+        p_max: f64,
         radius: impl Fn(u64) -> f32,
     ) -> Self {
         let cx_hi = ((width.saturating_sub(1)) as f32 / cell).floor() as i64;
@@ -171,36 +179,70 @@ impl DiscBand {
         let cols = (cx_hi + 3) as usize;
         let rows = (cy_hi - cy_lo + 3) as usize;
         let mut discs = Vec::with_capacity(cols * rows);
+        let mut row_start = Vec::with_capacity(rows + 1);
+        let mut present = Vec::new();
         for ny in ny0..ny0 + rows as i64 {
+            row_start.push(present.len());
             for nx in nx0..nx0 + cols as i64 {
                 let h = stream.bits(cell_index(nx, ny), purpose);
                 let g = mix64(h);
-                discs.push(Disc {
+                let d = Disc {
                     u: unit(h),
                     bx: (nx as f32 + frac(g, 0)) * cell,
                     by: (ny as f32 + frac(g, 16)) * cell,
                     r: radius(g).min(cell),
                     g,
-                });
+                };
+                discs.push(d);
+                if d.u < p_max {
+                    present.push((nx, d));
+                }
             }
         }
+        row_start.push(present.len());
         Self {
             cell,
             nx0,
             ny0,
             cols,
             discs,
+            p_max,
+            row_start,
+            present,
         }
     }
 
     /// Each cell holds its disc with probability `p`; returns the bits of the first disc (in
     /// row-major cell order) containing `(x, y)`.
+    #[inline]
     fn at(&self, x: f32, y: f32, p: f64) -> Option<u64> {
         // x, y are pixel coordinates (never negative).
         let (cx, cy) = (
             floor_nonneg(x / self.cell) as i64,
             floor_nonneg(y / self.cell) as i64,
         );
+        // The three lattice rows around the pixel are one run of the row-major `present` list.
+        let rows = usize::try_from(cy - 1 - self.ny0)
+            .ok()
+            .and_then(|r| self.row_start.get(r..r + 4));
+        // A disc the list leaves out has u >= p_max >= p, so every cell test would skip it.
+        let (Some(rows), true) = (rows, p <= self.p_max) else {
+            return self.at_all(cx, cy, x, y, p);
+        };
+        for &(nx, d) in &self.present[rows[0]..rows[3]] {
+            if nx < cx - 1 || nx > cx + 1 || d.u >= p {
+                continue;
+            }
+            if (x - d.bx).powi(2) + (y - d.by).powi(2) <= d.r * d.r {
+                return Some(d.g);
+            }
+        }
+        None
+    }
+
+    /// [`Self::at`] over every cell, for a `p` the `present` list may not cover.
+    #[cold]
+    fn at_all(&self, cx: i64, cy: i64, x: f32, y: f32, p: f64) -> Option<u64> {
         for ny in cy - 1..=cy + 1 {
             let row = (ny - self.ny0) as usize * self.cols;
             for nx in cx - 1..=cx + 1 {
@@ -217,31 +259,57 @@ impl DiscBand {
     }
 }
 
-/// Smooth value noise in [-1, 1] on a lattice of `cell` pixels along one image row: the lattice
-/// values of the two lattice rows around the image row, drawn once.
-struct DisplacementRow {
+/// Smooth value noise in [-1, 1] on a lattice of `cell` pixels over a whole image: the lattice
+/// values of every lattice row an image row interpolates between, drawn once per image.
+struct DisplacementField {
     cell: f32,
-    ty: f32,
-    top: Vec<f32>,
-    bottom: Vec<f32>,
+    /// Lattice values per lattice row.
+    cols: usize,
+    values: Vec<f32>,
 }
 
-impl DisplacementRow {
-    fn new(stream: &Stream, y: f32, cell: f32, purpose: u64, width: usize) -> Self {
-        let fy = y / cell;
-        let y0 = fy.floor();
-        let iy = y0 as i64;
-        let n = ((width.saturating_sub(1)) as f32 / cell).floor() as i64 + 2;
+impl DisplacementField {
+    fn new(stream: &Stream, cell: f32, purpose: u64, width: usize, height: usize) -> Self {
+        let cols = (((width.saturating_sub(1)) as f32 / cell).floor() as i64 + 2) as usize;
+        let iy_hi = ((height.saturating_sub(1)) as f32 / cell).floor() as i64 + 1;
         let corner =
             |ix: i64, iy: i64| (stream.uniform(cell_index(ix, iy), purpose) * 2.0 - 1.0) as f32;
-        Self {
-            cell,
-            ty: fy - y0,
-            top: (0..n).map(|ix| corner(ix, iy)).collect(),
-            bottom: (0..n).map(|ix| corner(ix, iy + 1)).collect(),
+        let mut values = Vec::with_capacity(cols * (iy_hi + 1) as usize);
+        for iy in 0..=iy_hi {
+            values.extend((0..cols as i64).map(|ix| corner(ix, iy)));
         }
+        Self { cell, cols, values }
     }
 
+    /// The field along image row `y`.
+    fn row(&self, y: f32) -> DisplacementRow<'_> {
+        let fy = y / self.cell;
+        let y0 = fy.floor();
+        let iy = y0 as usize;
+        let line = |k: usize| {
+            self.values
+                .get(k * self.cols..(k + 1) * self.cols)
+                .unwrap_or(&[])
+        };
+        DisplacementRow {
+            cell: self.cell,
+            ty: fy - y0,
+            top: line(iy),
+            bottom: line(iy + 1),
+        }
+    }
+}
+
+/// [`DisplacementField`] along one image row: the two lattice rows around it.
+struct DisplacementRow<'a> {
+    cell: f32,
+    ty: f32,
+    top: &'a [f32],
+    bottom: &'a [f32],
+}
+
+impl DisplacementRow<'_> {
+    #[inline]
     fn at(&self, x: f32) -> f32 {
         // x is a pixel column (never negative).
         let fx = x / self.cell;
@@ -262,6 +330,13 @@ impl DisplacementRow {
     }
 }
 
+/// The random lattices of one image's segmentation errors, drawn once and shared by its rows.
+pub(crate) struct SegmentationFrame {
+    displace: Option<(DisplacementField, DisplacementField)>,
+    confuse: Option<DiscBand>,
+    blobs: Option<DiscBand>,
+}
+
 impl SegmentationNoise {
     /// No errors at all: the label image equals the true classes.
     pub fn none() -> Self {
@@ -273,43 +348,60 @@ impl SegmentationNoise {
         }
     }
 
+    /// Draws the random lattices of one `width` x `height` image.
+    pub(crate) fn frame(&self, stream: &Stream, width: usize, height: usize) -> SegmentationFrame {
+        let displace = (self.boundary_px > 0.0).then(|| {
+            let cell = self.boundary_cell_px.max(1.0);
+            (
+                DisplacementField::new(stream, cell, P_DISPLACE_X, width, height),
+                DisplacementField::new(stream, cell, P_DISPLACE_Y, width, height),
+            )
+        });
+        // Displaced rows stay within the image; the lattice covers all of it.
+        let y_range = (0.0, height.saturating_sub(1) as f32);
+        let confusion_cell = self.confusion_cell_px.max(2) as f32;
+        let confuse = (self.confusion_rate > 0.0).then(|| {
+            let radius = |g: u64| confusion_cell * (0.35 + 0.35 * frac(g, 32));
+            let p_max = f64::from(self.confusion_rate);
+            DiscBand::new(
+                stream,
+                confusion_cell,
+                P_CONFUSE,
+                width,
+                y_range,
+                p_max,
+                radius,
+            )
+        });
+        let blobs = (self.blob_rate > 0.0).then(|| {
+            let r_max = self.blob_radius_px.clamp(1.0, BLOB_CELL_PX);
+            let radius = |g: u64| 1.0 + frac(g, 32) * (r_max - 1.0);
+            let p_max = f64::from(self.blob_rate);
+            DiscBand::new(stream, BLOB_CELL_PX, P_BLOB, width, y_range, p_max, radius)
+        });
+        SegmentationFrame {
+            displace,
+            confuse,
+            blobs,
+        }
+    }
+
     /// Fills one row of the noisy label image.
     pub(crate) fn apply_row(
         &self,
-        stream: &Stream,
+        frame: &SegmentationFrame,
         truth: &TruthImage<'_>,
         y: usize,
         out: &mut [u8],
     ) {
         let (width, height) = (truth.width, truth.height);
         let yf = y as f32;
-        let displace = (self.boundary_px > 0.0).then(|| {
-            let cell = self.boundary_cell_px.max(1.0);
-            (
-                DisplacementRow::new(stream, yf, cell, P_DISPLACE_X, width),
-                DisplacementRow::new(stream, yf, cell, P_DISPLACE_Y, width),
-            )
-        });
-        // Displaced rows stay within boundary_px of y, after clamping to the image.
-        let reach = if displace.is_some() {
-            self.boundary_px.ceil() + 1.0
-        } else {
-            0.0
-        };
-        let sy_range = (
-            (yf - reach).max(0.0),
-            (yf + reach).min(height.saturating_sub(1) as f32),
-        );
-        let confusion_cell = self.confusion_cell_px.max(2) as f32;
-        let confuse = (self.confusion_rate > 0.0).then(|| {
-            let radius = |g: u64| confusion_cell * (0.35 + 0.35 * frac(g, 32));
-            DiscBand::new(stream, confusion_cell, P_CONFUSE, width, sy_range, radius)
-        });
-        let blobs = (self.blob_rate > 0.0).then(|| {
-            let r_max = self.blob_radius_px.clamp(1.0, BLOB_CELL_PX);
-            let radius = |g: u64| 1.0 + frac(g, 32) * (r_max - 1.0);
-            DiscBand::new(stream, BLOB_CELL_PX, P_BLOB, width, (yf, yf), radius)
-        });
+        let displace = frame
+            .displace
+            .as_ref()
+            .map(|(fx, fy)| (fx.row(yf), fy.row(yf)));
+        let confuse = frame.confuse.as_ref();
+        let blobs = frame.blobs.as_ref();
         for (x, o) in out.iter_mut().enumerate() {
             let (mut sx, mut sy) = (x, y);
             if let Some((dx_row, dy_row)) = &displace {
@@ -321,7 +413,7 @@ impl SegmentationNoise {
             }
             let i = sy * width + sx;
             let mut label = truth.labels[i];
-            if let Some(band) = &confuse
+            if let Some(band) = confuse
                 && let Some((other, floor)) = partner(label)
             {
                 let ramp = (truth.depth[i] / self.confusion_range_m.max(1e-3)).clamp(floor, 1.0);
@@ -330,7 +422,7 @@ impl SegmentationNoise {
                     label = other;
                 }
             }
-            if let Some(band) = &blobs
+            if let Some(band) = blobs
                 && let Some(g) = band.at(x as f32, yf, f64::from(self.blob_rate))
             {
                 label = BLOB_CLASSES[(g >> 48) as usize % BLOB_CLASSES.len()] as u8;

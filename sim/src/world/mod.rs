@@ -231,7 +231,32 @@ thread_local! {
 
 impl LocalTiles {
     /// The tile `key` of `world`, from this thread's entries or else the shared cache.
+    #[inline]
     pub(crate) fn get(&mut self, world: &World, key: (i32, i32)) -> &Tile {
+        // Inline fast path for a tile held here with nothing to report to the shared cache: the
+        // call and the bookkeeping of the general path cost more than the lookup itself.
+        let epoch = world.cache.epoch.load(Ordering::Relaxed);
+        let is = |e: &LocalTile| e.key == key && e.world == world.uid;
+        let found = match self.entries.get(self.last) {
+            Some(e) if is(e) => Some(self.last),
+            _ => self.entries.iter().position(is),
+        };
+        if let Some(i) = found
+            && self.entries[i].epoch == epoch
+        {
+            self.clock += 1;
+            let clock = self.clock;
+            self.last = i;
+            let e = &mut self.entries[i];
+            e.used = clock;
+            return &e.tile;
+        }
+        self.get_slow(world, key)
+    }
+
+    /// [`Self::get`] for a tile not held here, or held since before the shared cache changed.
+    #[inline(never)]
+    fn get_slow(&mut self, world: &World, key: (i32, i32)) -> &Tile {
         self.clock += 1;
         let clock = self.clock;
         let epoch = world.cache.epoch.load(Ordering::Relaxed);
