@@ -135,9 +135,11 @@ impl LidarModel {
         Self::vlp32c(0.2)
     }
 
-    /// 0.6° steps (600 firings per sweep) for CPU-only runs.
+    /// 0.8° steps (450 firings per sweep) for CPU-only runs: LiDAR rays are the simulator's
+    /// largest single cost, and at 0.8° the returns are still 0.2 m apart at 15 m, half the cpu
+    /// map's 0.4 m cell.
     pub fn cpu() -> Self {
-        Self::vlp32c(0.6)
+        Self::vlp32c(0.8)
     }
 
     /// Firings per sweep.
@@ -833,7 +835,7 @@ impl LidarRig {
         Self::with_model(LidarModel::paper(), seed)
     }
 
-    /// Three VLP-32Cs at 0.6° steps.
+    /// Three VLP-32Cs at 0.8° steps.
     pub fn cpu(seed: u64) -> Self {
         Self::with_model(LidarModel::cpu(), seed)
     }
@@ -905,7 +907,7 @@ mod tests {
         r.sort();
         assert_eq!(r, (0..32).collect::<Vec<u16>>());
         assert_eq!(m.columns(), 1800);
-        assert_eq!(LidarModel::cpu().columns(), 600);
+        assert_eq!(LidarModel::cpu().columns(), 450);
     }
 
     #[test]
@@ -976,7 +978,7 @@ mod tests {
         );
         let scan = lidar.scan(&shell, &still, T0, &bare());
         let n = scan.points.len() as f64;
-        assert!(n > 0.98 * 600.0 * 32.0);
+        assert!(n > 0.98 * 450.0 * 32.0);
         let mean = scan.points.iter().map(|p| f64::from(p.range)).sum::<f64>() / n;
         let var = scan
             .points
@@ -990,7 +992,7 @@ mod tests {
             "range sigma {}",
             var.sqrt()
         );
-        let lost = 1.0 - n / (600.0 * 32.0);
+        let lost = 1.0 - n / (450.0 * 32.0);
         assert!((0.002..0.012).contains(&lost), "dropout {lost}");
     }
 
