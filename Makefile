@@ -27,7 +27,7 @@ LABEL_OUT ?= $(CURDIR)/out/hindsight-report
 help:
 	@echo "make demo | make test | make bench | make build | make clean"
 
-$(SETUP_STAMP): requirements.txt requirements.lock scripts/setup-python
+$(SETUP_STAMP): requirements.txt requirements.lock scripts/setup-python scripts/convert-efficientnet-weights
 	scripts/setup-python
 
 setup: $(SETUP_STAMP)
