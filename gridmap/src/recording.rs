@@ -750,6 +750,15 @@ impl RecordingInfo {
         self.channels.iter().find(|c| c.topic == topic)
     }
 
+    /// The pairs of the first metadata record called `name` (empty when there is none).
+    pub fn metadata_entries(&self, name: &str) -> BTreeMap<String, String> {
+        self.metadata
+            .iter()
+            .find(|m| m.name == name)
+            .map(|m| m.entries.clone())
+            .unwrap_or_default()
+    }
+
     /// Messages per topic (channels sharing a topic are summed).
     pub fn topic_counts(&self) -> BTreeMap<String, u64> {
         let mut out = BTreeMap::new();

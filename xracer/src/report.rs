@@ -243,13 +243,7 @@ struct Truth {
 
 fn load_truth(drive: &Path) -> Result<Truth, RunError> {
     let reader = RecordingReader::open_or_recover(drive)?;
-    let metadata = reader
-        .info()
-        .metadata
-        .iter()
-        .find(|m| m.name == "rr-sim")
-        .map(|m| m.entries.clone())
-        .unwrap_or_default();
+    let metadata = reader.info().metadata_entries("rr-sim");
     let filter =
         gridmap::recording::ReadFilter::new().topics(["/truth/map", "/truth/odom_in_world"]);
     let mut maps = BTreeMap::new();

@@ -200,13 +200,7 @@ impl Drive {
                 counts.get("/odom").copied().unwrap_or(0)
             )));
         }
-        let metadata = reader
-            .info()
-            .metadata
-            .iter()
-            .find(|m| m.name == "rr-sim")
-            .map(|m| m.entries.clone())
-            .unwrap_or_default();
+        let metadata = reader.info().metadata_entries("rr-sim");
         Ok(Self {
             sensors_path: sensors.to_path_buf(),
             maps_path,
