@@ -35,6 +35,7 @@
 
 mod markdown;
 pub mod plot;
+pub mod predictions;
 mod report;
 
 #[cfg(test)]
@@ -51,6 +52,10 @@ use crate::metrics::{
 };
 
 pub use markdown::Figure;
+pub use predictions::{
+    PREDICTIONS_FORMAT, PredictionMeta, PredictionSet, PredictionSetError, RawTensor,
+    write_prediction_set,
+};
 pub use report::{EvalReport, SkipCounts, SourceReport};
 
 /// The paper's reference: the hindsight labels.

@@ -229,6 +229,19 @@ impl BevPoolPlan {
         })
     }
 
+    /// The same plan sharing its index tensors (a cheap copy for a cache).
+    pub fn shallow_clone(&self) -> Self {
+        BevPoolPlan {
+            order: self.order.shallow_clone(),
+            starts: self.starts.shallow_clone(),
+            lengths: self.lengths.shallow_clone(),
+            cells: self.cells.shallow_clone(),
+            points: self.points,
+            rows: self.rows,
+            cols: self.cols,
+        }
+    }
+
     /// The device the plan's index tensors live on.
     pub fn device(&self) -> Device {
         self.order.device()
