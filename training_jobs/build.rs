@@ -1,3 +1,4 @@
-// The same rpath as the roadrunner crate (libtorch found without LD_LIBRARY_PATH); the logic
-// lives in one place, roadrunner/build.rs.
-include!("../roadrunner/build.rs");
+//! Build script: the same libtorch rpath as the roadrunner crate (the logic lives once, in
+//! roadrunner/build_rpath.rs).
+
+include!("../roadrunner/build_rpath.rs");
