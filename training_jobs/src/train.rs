@@ -63,6 +63,16 @@ pub enum TrainError {
         /// Checkpoint directory.
         checkpoint: String,
     },
+    /// The job stopped at `stop_after`, leaving a checkpoint to resume from.
+    #[error(
+        "training stopped after step {step} as asked; checkpoint in {checkpoint}; run the same command again to resume"
+    )]
+    Interrupted {
+        /// The last step taken.
+        step: u64,
+        /// Checkpoint directory.
+        checkpoint: String,
+    },
     /// A checkpoint could not be written or read.
     #[error("checkpoint {path}: {problem}")]
     Checkpoint {
@@ -109,6 +119,9 @@ pub struct TrainOptions {
     pub feature_cache: Option<PathBuf>,
     /// Show a progress bar.
     pub progress: bool,
+    /// Stop after this step with a checkpoint ([`TrainError::Interrupted`]), as a preempted job
+    /// would; the same command without it resumes.
+    pub stop_after: Option<u64>,
 }
 
 impl TrainOptions {
@@ -130,6 +143,7 @@ impl TrainOptions {
             trunk_weights,
             feature_cache: None,
             progress: false,
+            stop_after: None,
         }
     }
 
@@ -327,7 +341,6 @@ pub fn train(
     let started = Instant::now();
     let base_elapsed = progress.elapsed_s;
     let mut window = (0.0, 0.0, 0.0, 0u64);
-    let mut last_checkpoint = progress.step;
     while progress.step < opts.steps {
         let step = progress.step;
         let batch = batch_indices(n, opts.batch_size, opts.seed, step);
@@ -390,14 +403,21 @@ pub fn train(
             window = (0.0, 0.0, 0.0, 0);
         }
         bar.set_position(progress.step);
-        if progress.step % opts.checkpoint_every == 0 && progress.step < opts.steps {
+        let stop =
+            opts.stop_after.is_some_and(|s| progress.step >= s) && progress.step < opts.steps;
+        if (progress.step % opts.checkpoint_every == 0 && progress.step < opts.steps) || stop {
             progress.elapsed_s = base_elapsed + started.elapsed().as_secs_f64();
             save_checkpoint(&ckpt, &net, &opt, &progress)?;
-            last_checkpoint = progress.step;
+        }
+        if stop {
+            bar.abandon();
+            return Err(TrainError::Interrupted {
+                step: progress.step,
+                checkpoint: ckpt.display().to_string(),
+            });
         }
     }
     bar.finish();
-    let _ = last_checkpoint;
     let duration_s = base_elapsed + started.elapsed().as_secs_f64();
     drop(prepared);
 

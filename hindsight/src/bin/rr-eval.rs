@@ -2,12 +2,13 @@
 //! RoadRunner models) against a reference on a dataset split, as the paper's Tables II and III
 //! and Figures 8–10: a Markdown report with PNG plots, or the same numbers as JSON.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
+use gridmap::LayerKind;
 use hindsight::dataset::snapshot::{Snapshot, Split};
-use hindsight::eval::{EvalConfig, Evaluation, SampleOutcome};
+use hindsight::eval::{EvalConfig, Evaluation, PredictionSet, SampleOutcome};
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Parser)]
@@ -54,6 +55,81 @@ struct Cli {
     /// Print the numbers as JSON on stdout (one object per source: totals and per-band values).
     #[arg(long)]
     json: bool,
+    /// A prediction set (`rr-train predict`) scored as one more source, `NAME=FILE` or `FILE`
+    /// (named `roadrunner`); repeatable.
+    #[arg(long)]
+    predictions: Vec<String>,
+    /// A model artifact scored as one more source, `NAME=DIR` or `DIR` (named `roadrunner`):
+    /// its prediction set for this snapshot and split is made with `rr-train predict` (found
+    /// next to this binary, else on PATH) and cached under `<root>/predictions/`; repeatable.
+    #[arg(long)]
+    model: Vec<String>,
+}
+
+/// `NAME=VALUE` or `VALUE` with the default name.
+fn named(arg: &str) -> (String, String) {
+    match arg.split_once('=') {
+        Some((n, v)) if !n.is_empty() && !n.contains('/') => (n.to_string(), v.to_string()),
+        _ => ("roadrunner".to_string(), arg.to_string()),
+    }
+}
+
+/// The prediction set of a model artifact on a snapshot split, made by `rr-train predict`
+/// unless cached (the cache key is the model's weights hash, the snapshot and the split).
+fn model_predictions(
+    artifact: &Path,
+    root: &Path,
+    snap: &Snapshot,
+    split: Split,
+) -> Result<PathBuf> {
+    let mpath = artifact.join("manifest.json");
+    let manifest: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(&mpath)
+            .with_context(|| format!("reading the model manifest {}", mpath.display()))?,
+    )
+    .with_context(|| format!("{} is not a model manifest", mpath.display()))?;
+    let Some(sha) = manifest["weights_sha256"].as_str() else {
+        bail!(
+            "{} has no weights_sha256; is it a model artifact?",
+            mpath.display()
+        );
+    };
+    let out = root.join("predictions").join(format!(
+        "{}-{}-{}.safetensors",
+        &sha[..sha.len().min(16)],
+        &snap.id()[..16],
+        split.name()
+    ));
+    if out.is_file() {
+        return Ok(out);
+    }
+    let sibling = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(|d| d.join("rr-train")))
+        .filter(|p| p.is_file());
+    let exe = sibling.unwrap_or_else(|| PathBuf::from("rr-train"));
+    let status = std::process::Command::new(&exe)
+        .args(["predict", "--artifact"])
+        .arg(artifact)
+        .arg("--root")
+        .arg(root)
+        .args(["--snapshot", snap.id(), "--split", split.name(), "--out"])
+        .arg(&out)
+        .status()
+        .with_context(|| {
+            format!(
+                "running {} (build it with `cargo build --release -p rr-training-jobs`)",
+                exe.display()
+            )
+        })?;
+    if !status.success() {
+        bail!(
+            "{} predict failed ({status}) for the model {}",
+            exe.display(),
+            artifact.display()
+        );
+    }
+    Ok(out)
 }
 
 const DATASET_SOURCES: [&str; 3] = ["xracer", "hindsight", "truth"];
@@ -78,7 +154,9 @@ fn main() -> Result<()> {
             DATASET_SOURCES.join(", ")
         );
     }
-    let sources: Vec<String> = if cli.sources.is_empty() {
+    let mut predicted: Vec<(String, String)> = cli.predictions.iter().map(|p| named(p)).collect();
+    let models: Vec<(String, String)> = cli.model.iter().map(|p| named(p)).collect();
+    let mut sources: Vec<String> = if cli.sources.is_empty() {
         DATASET_SOURCES
             .iter()
             .filter(|s| **s != cli.reference)
@@ -87,8 +165,18 @@ fn main() -> Result<()> {
     } else {
         cli.sources.clone()
     };
+    for (name, _) in predicted.iter().chain(&models) {
+        if !sources.contains(name) {
+            sources.push(name.clone());
+        }
+    }
+    let extra: Vec<&str> = predicted
+        .iter()
+        .chain(&models)
+        .map(|(n, _)| n.as_str())
+        .collect();
     for s in &sources {
-        if !DATASET_SOURCES.contains(&s.as_str()) {
+        if !DATASET_SOURCES.contains(&s.as_str()) && !extra.contains(&s.as_str()) {
             bail!(
                 "unknown source `{s}`; a dataset holds {}",
                 DATASET_SOURCES.join(", ")
@@ -113,6 +201,27 @@ fn main() -> Result<()> {
             snap.manifest().count(Split::Test)
         );
     }
+    for (name, dir) in &models {
+        let path = model_predictions(Path::new(dir), &cli.root, &snap, split)?;
+        predicted.push((name.clone(), path.display().to_string()));
+    }
+    let mut sets = Vec::new();
+    for (name, file) in &predicted {
+        let set = PredictionSet::open(Path::new(file))?;
+        let meta = set.meta();
+        if meta.snapshot != snap.id() || meta.split != split.name() {
+            bail!(
+                "prediction set {file} was made for snapshot {} split {}, not {} split {}; make it with `rr-train predict --snapshot {} --split {}`",
+                &meta.snapshot[..meta.snapshot.len().min(12)],
+                meta.split,
+                &snap.id()[..12],
+                split.name(),
+                &snap.id()[..12],
+                split.name()
+            );
+        }
+        sets.push((name.clone(), file.clone(), set));
+    }
     let mut config = EvalConfig::new(cli.reference.clone(), sources);
     config.report_band_width_m = cli.band_m;
     config.nearest_fill = cli.fill.iter().filter(|s| *s != "none").cloned().collect();
@@ -127,6 +236,24 @@ fn main() -> Result<()> {
     for sample in snap.samples(split) {
         let sample = sample.context("reading a sample")?;
         let mut maps = sample.evaluation_maps();
+        for (name, file, set) in &sets {
+            let Some((e, t)) = set.maps(sample.stamp_ns) else {
+                bail!(
+                    "prediction set {file} has no sample at {} ns",
+                    sample.stamp_ns
+                );
+            };
+            maps.add_layer_data(&format!("{name}/elevation"), LayerKind::Height, e.to_vec())
+                .with_context(|| {
+                    format!("prediction set {file} does not fit the dataset's grid")
+                })?;
+            maps.add_layer_data(
+                &format!("{name}/traversability"),
+                LayerKind::Scalar,
+                t.to_vec(),
+            )
+            .with_context(|| format!("prediction set {file} does not fit the dataset's grid"))?;
+        }
         if ahead {
             mask_behind(&mut maps, &cli.reference);
         }
