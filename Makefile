@@ -22,7 +22,7 @@ DEMO_OUT ?= $(CURDIR)/out/demo
 REPORT_OUT ?= $(CURDIR)/out/xracer-report
 LABEL_OUT ?= $(CURDIR)/out/hindsight-report
 
-.PHONY: help setup build test lint unit demo bench xracer-report hindsight-report clean distclean
+.PHONY: help setup build test lint unit demo bench xracer-report hindsight-report roadrunner-report clean distclean
 
 help:
 	@echo "make demo | make test | make bench | make build | make clean"
@@ -45,7 +45,7 @@ unit: setup
 test: lint unit
 
 demo: setup
-	cargo build --release --locked -p rr-gridmap -p rr-sim -p rr-xracer -p rr-hindsight --bins
+	cargo build --release --locked -p rr-gridmap -p rr-sim -p rr-xracer -p rr-hindsight -p rr-training-jobs --bins
 	target/release/rr-recording demo --out $(DEMO_OUT)
 	target/release/rr-sim record --world oak-savanna:7 --route trail --duration 10s --preset cpu \
 	  --out $(DEMO_OUT)/sim_oak-savanna-7.mcap
@@ -62,6 +62,13 @@ demo: setup
 	target/release/rr-eval --root $(DEMO_OUT)/datasets --snapshot $$(awk '/^snapshot/ {print $$2}' $(DEMO_OUT)/dataset.txt) \
 	  --split val --reference hindsight --sources xracer,truth --out $(DEMO_OUT)/eval
 	@echo "evaluation report: $(DEMO_OUT)/eval/report.md"
+	rm -rf $(DEMO_OUT)/model
+	target/release/rr-train fit --root $(DEMO_OUT)/datasets --snapshot $$(awk '/^snapshot/ {print $$2}' $(DEMO_OUT)/dataset.txt) \
+	  --preset cpu --steps 60 --batch-size 4 --max-val-samples 20 --out $(DEMO_OUT)/model
+	target/release/rr-eval --root $(DEMO_OUT)/datasets --snapshot $$(awk '/^snapshot/ {print $$2}' $(DEMO_OUT)/dataset.txt) \
+	  --split val --reference hindsight --model $(DEMO_OUT)/model --sources xracer \
+	  --out $(DEMO_OUT)/eval-model --compare-md $(DEMO_OUT)/eval-model/compare.md
+	@echo "model artifact: $(DEMO_OUT)/model (a 60-step demo model; see roadrunner/README.md for the trained results)"
 
 # Label fidelity in hindsight/README.md: the held-out drive (test seed 9001) mapped by X-Racer on
 # the paper's 100 m grid, its hindsight labels and X-Racer's online maps both scored against the
@@ -91,8 +98,16 @@ xracer-report: setup
 	  --out $(REPORT_OUT)/accuracy.md
 	python3 scripts/splice-section xracer/README.md accuracy $(REPORT_OUT)/accuracy.md
 
+# RoadRunner against X-Racer in roadrunner/README.md: drives in five training worlds and the
+# held-out world oak-savanna:9001, the cpu-preset model trained on them (about an hour on this
+# 2-core machine), scored on the held-out world.
+RESULTS_OUT ?= $(CURDIR)/out/roadrunner-results
+roadrunner-report: setup
+	cargo build --release --locked -p rr-sim -p rr-xracer -p rr-hindsight -p rr-training-jobs --bins
+	scripts/roadrunner-report $(RESULTS_OUT)
+
 bench: setup
-	cargo bench --locked -p rr-gridmap -p rr-sim -p rr-xracer -p rr-hindsight --benches
+	cargo bench --locked -p rr-gridmap -p rr-sim -p rr-xracer -p rr-hindsight -p rr-roadrunner --benches
 
 clean:
 	cargo clean

@@ -107,6 +107,17 @@ impl ResidualDecoder {
         });
     }
 
+    /// Sets the output projection's bias of output `channel` to `bias`: the traversability
+    /// head starts at sigmoid(bias), near the label's mean, instead of at 0.5 (most cells are
+    /// safe, paper Fig. 5), so the first steps are not spent unlearning a uniform 0.5.
+    pub fn set_output_bias(&mut self, channel: i64, bias: f64) {
+        tch::no_grad(|| {
+            if let Some(b) = &self.head.bs {
+                let _ = b.narrow(0, channel, 1).fill_(bias);
+            }
+        });
+    }
+
     /// Decodes fused features B x C_in x H x W into B x outputs x H x W.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor, tch::TchError> {
         let size = x.size();

@@ -137,6 +137,9 @@ pub struct FrameFlags {
     pub missing_cameras: Vec<String>,
 }
 
+/// Initial traversability logit: sigmoid(−3) ≈ 0.05, about the mean wheel risk of the labels.
+const TRAVERSABILITY_BIAS: f64 = -3.0;
+
 enum Decoders {
     Separate {
         elevation: Box<ResidualDecoder>,
@@ -220,6 +223,7 @@ impl RoadRunnerNet {
         let decoders = if cfg.ablation.common_decoder {
             let mut d = ResidualDecoder::new(&(&root / "decoder"), cin, &cfg.decoder, 2);
             d.zero_output(0);
+            d.set_output_bias(1, TRAVERSABILITY_BIAS);
             Decoders::Common(Box::new(d))
         } else {
             let mut elevation =
@@ -227,12 +231,16 @@ impl RoadRunnerNet {
             elevation.zero_output(0);
             Decoders::Separate {
                 elevation: Box::new(elevation),
-                traversability: Box::new(ResidualDecoder::new(
-                    &(&root / "traversability_decoder"),
-                    cin,
-                    &cfg.decoder,
-                    1,
-                )),
+                traversability: Box::new({
+                    let mut d = ResidualDecoder::new(
+                        &(&root / "traversability_decoder"),
+                        cin,
+                        &cfg.decoder,
+                        1,
+                    );
+                    d.set_output_bias(0, TRAVERSABILITY_BIAS);
+                    d
+                }),
             }
         };
         let frustum = fr.frustum().map_err(LiftError::from)?;
