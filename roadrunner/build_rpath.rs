@@ -5,7 +5,7 @@
 // torch-sys declares `links = "tch"` and prints `cargo:libtorch_lib=<dir>`, which cargo hands
 // to direct dependents as `DEP_TCH_LIBTORCH_LIB`; that is why this crate names torch-sys itself.
 
-fn main() {
+fn emit_rpath() {
     println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
     match std::env::var("DEP_TCH_LIBTORCH_LIB") {
         Ok(dir) if !dir.is_empty() => {

@@ -628,6 +628,18 @@ impl SampleSet {
         cfg: &ModelConfig,
         options: &LoadOptions,
     ) -> Result<Self, DataError> {
+        Self::load_with_progress(snapshot, split, cfg, options, &mut |_, _| {})
+    }
+
+    /// [`SampleSet::load`], calling `progress(done, total)` after each sample (for a progress
+    /// bar: decoding thousands of samples takes minutes).
+    pub fn load_with_progress(
+        snapshot: &Snapshot,
+        split: Split,
+        cfg: &ModelConfig,
+        options: &LoadOptions,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<Self, DataError> {
         let manifest = snapshot.manifest();
         let s = &manifest.settings;
         // A whole-snapshot mismatch is refused before any shard is read.
@@ -661,6 +673,7 @@ impl SampleSet {
             }
         }
         let chosen = evenly_spaced(refs.len(), options.max_samples);
+        let total = chosen.len();
         let mut samples = Vec::with_capacity(chosen.len());
         let mut shard: Option<(String, Shard)> = None;
         for i in chosen {
@@ -712,6 +725,7 @@ impl SampleSet {
             })()
             .map_err(at)?;
             samples.push(loaded);
+            progress(samples.len(), total);
         }
         tracing::debug!(
             snapshot = snapshot.id(),

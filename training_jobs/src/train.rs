@@ -248,7 +248,8 @@ pub fn train(
         weighting: cfg.ablation.loss_weighting,
         elevation_scale: cfg.elevation_scale,
     };
-    let set = SampleSet::load(
+    let load_bar = progress_bar(opts.progress, 0, "decode");
+    let set = SampleSet::load_with_progress(
         &snapshot,
         Split::Train,
         &cfg,
@@ -256,7 +257,12 @@ pub fn train(
             targets,
             max_samples: opts.max_train_samples,
         },
+        &mut |done, total| {
+            load_bar.set_length(total as u64);
+            load_bar.set_position(done as u64);
+        },
     )?;
+    load_bar.finish_and_clear();
     if set.is_empty() {
         return Err(TrainError::Options(format!(
             "snapshot {} has no training samples; build a dataset with more drives",
@@ -470,6 +476,20 @@ pub fn train(
     })
 }
 
+/// A bar of `len` samples (hidden when `show` is false).
+fn progress_bar(show: bool, len: u64, prefix: &'static str) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let b = ProgressBar::new(len);
+    b.set_style(
+        ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} samples")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    b.set_prefix(prefix);
+    b
+}
+
 /// The crate version and, when the build knew it, the git commit.
 pub fn code_version() -> String {
     let commit = option_env!("RR_GIT_COMMIT").unwrap_or("unknown");
@@ -510,19 +530,7 @@ fn prepare_all(
 ) -> Result<Vec<Prepared>, TrainError> {
     let cfg = net.config();
     let device = net.device();
-    let bar = if opts.progress {
-        let b = ProgressBar::new(set.len() as u64);
-        b.set_style(
-            ProgressStyle::with_template(
-                "{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} samples",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        b.set_prefix("features");
-        b
-    } else {
-        ProgressBar::hidden()
-    };
+    let bar = progress_bar(opts.progress, set.len() as u64, "features");
     let mut out = Vec::with_capacity(set.len());
     let (rows, cols) = (cfg.grid_rows, cfg.grid_cols);
     for i in 0..set.len() {

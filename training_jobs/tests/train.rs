@@ -4,65 +4,18 @@
 //! when damaged or mismatched.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
-
 use hindsight::dataset::snapshot::{Snapshot, Split};
-use hindsight::dataset::{BuildConfig, DriveInput, build_snapshot};
 use roadrunner::artifact::{ArtifactError, MANIFEST_FILE, WEIGHTS_FILE, read_manifest};
 use roadrunner::efficientnet::default_weights_path;
 use roadrunner::predictor::{PredictError, Predictor};
-use sim::record::{Drive, SimConfig};
-use sim::world::{RouteKind, WorldId};
 use tch::Device;
 use training_jobs::data::{camera_names, frame_from_sample};
 use training_jobs::train::{TrainError, TrainOptions, train};
 
-struct Dataset {
-    root: PathBuf,
-    id: String,
-}
+mod common;
 
-/// One dataset per test binary, rebuilt on every run in a fixed directory (so runs never pile
-/// up copies) from a 4 s cpu-preset drive.
-fn dataset() -> &'static Dataset {
-    static DATASET: OnceLock<Dataset> = OnceLock::new();
-    DATASET.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("train-tests");
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        let sensors = dir.join("drive.mcap");
-        Drive {
-            world: "oak-savanna:21".parse::<WorldId>().unwrap(),
-            route: RouteKind::Trail,
-            duration_s: 4.0,
-            config: SimConfig::preset("cpu").unwrap(),
-        }
-        .record(&sensors, |_| {})
-        .unwrap();
-        let maps = dir.join("xracer.mcap");
-        xracer::recording::run_recording(
-            &sensors,
-            &maps,
-            xracer::XRacerConfig::cpu(),
-            "cpu",
-            "test-vehicle",
-            |_| {},
-        )
-        .unwrap();
-        let root = dir.join("store");
-        let mut config = BuildConfig::preset("cpu").unwrap();
-        config.shard_samples = 8;
-        let input = DriveInput {
-            sensors: sensors.clone(),
-            maps: Some(maps.clone()),
-        };
-        let report = build_snapshot(&root, &[input], None, &config, |_, _| {}).unwrap();
-        Dataset {
-            root,
-            id: report.id,
-        }
-    })
+fn dataset() -> &'static common::Dataset {
+    common::dataset("train-tests")
 }
 
 fn options(steps: u64) -> TrainOptions {

@@ -69,6 +69,9 @@ enum Command {
         /// Split to score on.
         #[arg(long, default_value = "test")]
         split: String,
+        /// Score at most this many samples of the split (evenly spaced; default: all).
+        #[arg(long)]
+        max_eval_samples: Option<usize>,
         /// Directory for the artifacts and `ablations.md`.
         #[arg(long)]
         out: PathBuf,
@@ -273,6 +276,7 @@ fn main() -> Result<()> {
             common,
             only,
             split,
+            max_eval_samples,
             out,
         } => {
             let split: Split = split.parse()?;
@@ -294,16 +298,21 @@ fn main() -> Result<()> {
                 a.max_val_samples = Some(0);
                 fit(&a, name, &dir)?;
                 let (net, _) = load_artifact(&dir, device(&common.device)?)?;
-                let (report, _) = validate(&net, &snap, split, None, true)?;
+                let (report, n) = validate(&net, &snap, split, max_eval_samples, true)?;
+                eprintln!("scored {n} samples of split {}", split.name());
                 rows.push((name.clone(), report));
             }
             let md = format!(
-                "Snapshot `{}`, split `{}`, preset `{}`, {} steps, batch {}; scored against the hindsight labels (paper Table IV).\n\n{}",
+                "Snapshot `{}`, split `{}`{}, preset `{}`, {} steps, batch {}{}; scored against the hindsight labels (paper Table IV).\n\n{}",
                 &snap.id()[..12],
                 split.name(),
+                max_eval_samples.map_or(String::new(), |n| format!(" ({n} evenly spaced samples)")),
                 common.preset,
                 common.steps,
                 common.batch_size,
+                common
+                    .max_train_samples
+                    .map_or(String::new(), |n| format!(", {n} training samples")),
                 table(&rows)
             );
             std::fs::create_dir_all(&out)?;
