@@ -137,6 +137,44 @@ pub struct FrameFlags {
     pub missing_cameras: Vec<String>,
 }
 
+/// The last splat plan and the calibration it was built for.
+#[derive(Debug, Default)]
+pub struct PlanCache {
+    entry: Option<(Vec<u64>, BevPoolPlan)>,
+    /// Plans built (cache misses) so far.
+    pub built: u64,
+}
+
+impl PlanCache {
+    /// The exact bits of every camera's calibration (and which cameras have an image).
+    fn key(geoms: &[Option<CameraGeometry>]) -> Vec<u64> {
+        let mut k = Vec::with_capacity(geoms.len() * 22);
+        for g in geoms {
+            match g {
+                None => k.push(u64::MAX),
+                Some(g) => {
+                    k.push(0);
+                    k.extend(g.intrinsics.iter().flatten().map(|v| v.to_bits()));
+                    k.extend(g.rotation.iter().flatten().map(|v| v.to_bits()));
+                    k.extend(g.translation.iter().map(|v| v.to_bits()));
+                }
+            }
+        }
+        k
+    }
+
+    fn get(&self, key: &[u64]) -> Option<BevPoolPlan> {
+        match &self.entry {
+            Some((k, plan)) if k.as_slice() == key => Some(plan.shallow_clone()),
+            _ => None,
+        }
+    }
+
+    fn put(&mut self, key: Vec<u64>, plan: BevPoolPlan) {
+        self.entry = Some((key, plan));
+    }
+}
+
 /// Initial traversability logit: sigmoid(−3) ≈ 0.05, about the mean wheel risk of the labels.
 const TRAVERSABILITY_BIAS: f64 = -3.0;
 
@@ -369,6 +407,17 @@ impl RoadRunnerNet {
     /// of the model's size, a prior of the grid's size. A camera without an image is flagged and
     /// contributes nothing; its image slot is zero.
     pub fn prepare(&self, frames: &[Frame]) -> Result<(NetInput, Vec<FrameFlags>), ModelError> {
+        self.prepare_cached(frames, &mut PlanCache::default())
+    }
+
+    /// [`Self::prepare`], reusing the splat plan of `cache` when a frame's calibration is
+    /// bit-for-bit the one the plan was built for (a vehicle whose base frame is its body frame
+    /// sees one calibration for the whole drive: BEVFusion's precomputation).
+    pub fn prepare_cached(
+        &self,
+        frames: &[Frame],
+        cache: &mut PlanCache,
+    ) -> Result<(NetInput, Vec<FrameFlags>), ModelError> {
         let cfg = &self.cfg;
         let device = self.device();
         if frames.is_empty() {
@@ -441,9 +490,18 @@ impl RoadRunnerNet {
                 ));
             }
             let plan = if cfg.ablation.camera {
-                frame_plan(&self.frustum, &geoms, &cfg.grid())?
-                    .to_device(device)
-                    .map_err(LiftError::from)?
+                let key = PlanCache::key(&geoms);
+                match cache.get(&key) {
+                    Some(plan) => plan,
+                    None => {
+                        let plan = frame_plan(&self.frustum, &geoms, &cfg.grid())?
+                            .to_device(device)
+                            .map_err(LiftError::from)?;
+                        cache.put(key, plan.shallow_clone());
+                        cache.built += 1;
+                        plan
+                    }
+                }
             } else {
                 BevPoolPlan::from_ranks(
                     &Tensor::f_zeros([0], (Kind::Int64, Device::Cpu))?,

@@ -9,7 +9,7 @@ use tch::{Device, Kind};
 
 use crate::artifact::{ArtifactError, CameraCalibration, ModelManifest, load_artifact};
 use crate::frame::Frame;
-use crate::model::{FrameFlags, ModelError, RoadRunnerNet, StageTimes};
+use crate::model::{FrameFlags, ModelError, PlanCache, RoadRunnerNet, StageTimes};
 
 /// Why a prediction failed.
 #[derive(Debug, thiserror::Error)]
@@ -69,18 +69,27 @@ const AXIS_TOL_DEG: f64 = 20.0;
 pub struct Predictor {
     net: RoadRunnerNet,
     manifest: ModelManifest,
+    plans: std::sync::Mutex<PlanCache>,
 }
 
 impl Predictor {
     /// Loads and checks an artifact directory onto `device`.
     pub fn load(dir: &Path, device: Device) -> Result<Self, PredictError> {
         let (net, manifest) = load_artifact(dir, device)?;
-        Ok(Predictor { net, manifest })
+        Ok(Predictor {
+            net,
+            manifest,
+            plans: Default::default(),
+        })
     }
 
     /// A predictor for a network already in memory (e.g. right after training).
     pub fn from_parts(net: RoadRunnerNet, manifest: ModelManifest) -> Self {
-        Predictor { net, manifest }
+        Predictor {
+            net,
+            manifest,
+            plans: Default::default(),
+        }
     }
 
     /// The artifact's manifest.
@@ -91,6 +100,11 @@ impl Predictor {
     /// The network.
     pub fn net(&self) -> &RoadRunnerNet {
         &self.net
+    }
+
+    /// Splat plans built so far (one per distinct calibration seen in a row).
+    pub fn plans_built(&self) -> u64 {
+        self.plans.lock().map(|c| c.built).unwrap_or(0)
     }
 
     /// The device the predictor runs on.
@@ -126,7 +140,13 @@ impl Predictor {
     pub fn predict(&self, frame: &Frame) -> Result<Prediction, PredictError> {
         let t0 = Instant::now();
         self.check_calibration(frame)?;
-        let (input, mut flags) = self.net.prepare(std::slice::from_ref(frame))?;
+        let (input, mut flags) = {
+            // A poisoned lock only means another thread panicked mid-prediction; the cache
+            // holds either a complete plan or none, so it stays usable.
+            let mut cache = self.plans.lock().unwrap_or_else(|p| p.into_inner());
+            self.net
+                .prepare_cached(std::slice::from_ref(frame), &mut cache)?
+        };
         let prepare_ms = t0.elapsed().as_secs_f64() * 1e3;
         let (out, mut times) = self.net.predict(&input)?;
         times.prepare_ms = prepare_ms;

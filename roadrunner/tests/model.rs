@@ -215,3 +215,29 @@ fn ablations_change_the_network() {
         .parameter_counts();
     assert!(common.decoders < full.decoders && common.decoders > full.decoders / 3);
 }
+
+#[test]
+fn the_splat_plan_is_reused_while_the_calibration_stays() {
+    let cfg = ModelConfig::cpu();
+    let net = RoadRunnerNet::new(&cfg, None, Device::Cpu).unwrap();
+    let mut cache = roadrunner::model::PlanCache::default();
+    let a = synthetic::frame(&cfg, 1_000, 7);
+    let b = synthetic::frame(&cfg, 2_000, 8);
+    let (first, _) = net
+        .prepare_cached(std::slice::from_ref(&a), &mut cache)
+        .unwrap();
+    let (again, _) = net
+        .prepare_cached(std::slice::from_ref(&b), &mut cache)
+        .unwrap();
+    assert_eq!(cache.built, 1);
+    assert_eq!(first.plans[0].order(), again.plans[0].order());
+    // The vehicle pitches by a hair: a new calibration, a new plan.
+    let mut c = a.clone();
+    c.cameras[1].camera_to_base[2][3] += 0.01;
+    let (moved, _) = net
+        .prepare_cached(std::slice::from_ref(&c), &mut cache)
+        .unwrap();
+    assert_eq!(cache.built, 2);
+    let (fresh, _) = net.prepare(std::slice::from_ref(&c)).unwrap();
+    assert_eq!(moved.plans[0].cells(), fresh.plans[0].cells());
+}
