@@ -7,7 +7,7 @@ use tch::nn;
 use tch::{Kind, Tensor};
 
 use crate::bev_pool::{BevGrid, BevPoolPlan, PoolError};
-use crate::frustum::{CameraGeometry, FrustumConfig, FrustumError, frustum_in_base};
+use crate::frustum::{CameraGeometry, FrustumError, frustum_in_base};
 
 /// Why the lift failed.
 #[derive(Debug, thiserror::Error)]
@@ -212,9 +212,4 @@ pub fn frame_plan(
     }
     let ranks = Tensor::f_cat(&ranks, 0)?;
     Ok(BevPoolPlan::from_ranks(&ranks, grid.rows, grid.cols)?)
-}
-
-/// The lift's frustum (N_D x fH x fW x 3, f64, camera frame) for `cfg`.
-pub fn frustum(cfg: &FrustumConfig) -> Result<Tensor, LiftError> {
-    Ok(cfg.frustum()?)
 }
