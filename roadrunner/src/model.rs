@@ -464,7 +464,10 @@ impl RoadRunnerNet {
                         {
                             return Err(bad(format!("camera {name}: calibration is not finite")));
                         }
-                        images.push(image_tensor(img)?);
+                        // The LiDAR-only ablation never reads the images.
+                        if cfg.ablation.camera {
+                            images.push(image_tensor(img)?);
+                        }
                         let m = &c.camera_to_base;
                         geoms.push(Some(CameraGeometry {
                             intrinsics: c.intrinsics,
@@ -478,7 +481,9 @@ impl RoadRunnerNet {
                     }
                     None => {
                         flag.missing_cameras.push(name.clone());
-                        images.push(Tensor::f_zeros([3, h, w], (Kind::Float, Device::Cpu))?);
+                        if cfg.ablation.camera {
+                            images.push(Tensor::f_zeros([3, h, w], (Kind::Float, Device::Cpu))?);
+                        }
                         geoms.push(None);
                     }
                 }
