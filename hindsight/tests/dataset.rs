@@ -137,11 +137,11 @@ fn snapshots_hold_consistent_samples_share_shards_and_refuse_bad_input() {
             near > 500 && on * 10 > near * 7,
             "sample {i}: {on} of {near} points on the ground"
         );
-        // The prior is the previous online elevation, normalised.
+        // The prior is the previous online elevation, normalised; unknown cells are NaN.
         let prior = s.maps.layer("prior/elevation").unwrap();
-        assert!(prior.iter().all(|v| (-1.0..=1.0).contains(v)));
+        assert!(prior.iter().all(|v| v.is_nan() || (-1.0..=1.0).contains(v)));
         if i > 0 {
-            let known = prior.iter().filter(|v| **v != 0.0).count();
+            let known = prior.iter().filter(|v| !v.is_nan()).count();
             assert!(known * 4 > prior.len(), "sample {i}: prior mostly empty");
         }
         if s.has_truth {

@@ -524,18 +524,7 @@ impl RoadRunnerNet {
             );
             let prior = match &f.prior_elevation {
                 Some(p) if p.len() == cells => {
-                    // Unknown cells must be 0, never NaN, or one NaN would poison the decoder.
-                    let clean: Vec<f32> = p
-                        .iter()
-                        .map(|v| {
-                            if v.is_finite() {
-                                v.clamp(-1.0, 1.0)
-                            } else {
-                                0.0
-                            }
-                        })
-                        .collect();
-                    Tensor::f_from_slice(&clean)?
+                    Tensor::f_from_slice(&dense_prior(p, cfg.grid_rows, cfg.grid_cols))?
                 }
                 Some(p) => {
                     return Err(bad(format!(
@@ -712,4 +701,28 @@ impl RoadRunnerNet {
 
 fn ms(t0: Instant) -> f64 {
     t0.elapsed().as_secs_f64() * 1e3
+}
+
+/// The network's prior input from a normalised prior elevation with unknown (non-finite)
+/// cells: the paper supplies the nearest-neighbour interpolated elevation (Section III-D,
+/// "Multi-Modal Fusion"), so each unknown cell takes its nearest known cell's value, clipped to
+/// [−1, 1]. A prior with no known cell is all 0, the normalised "no information" value.
+pub fn dense_prior(prior: &[f32], rows: i64, cols: i64) -> Vec<f32> {
+    let mut dense: Vec<f32> = prior
+        .iter()
+        .map(|v| {
+            if v.is_finite() {
+                v.clamp(-1.0, 1.0)
+            } else {
+                f32::NAN
+            }
+        })
+        .collect();
+    gridmap::filter::inpaint_nearest(&mut dense, rows as usize, cols as usize, None);
+    for v in &mut dense {
+        if v.is_nan() {
+            *v = 0.0;
+        }
+    }
+    dense
 }

@@ -175,13 +175,34 @@ fn bad_frames_are_refused_with_what_to_do() {
     let mut f = good.clone();
     f.cameras[0].intrinsics[0][0] = f64::NAN;
     assert!(msg(&f).contains("not finite"));
-    // NaN in the prior (unknown cells) becomes 0 rather than poisoning the decoder.
+    // Unknown (NaN) prior cells take their nearest known cell's value (paper Section III-D)
+    // rather than poisoning the decoder; a prior with no known cell is all 0.
     let mut f = good.clone();
+    let cols = ModelConfig::cpu().grid_cols as usize;
     if let Some(p) = f.prior_elevation.as_mut() {
-        p[7] = f32::NAN;
+        p.fill(f32::NAN);
+        p[0] = 0.25;
+        p[cols * 10 + 100] = -0.5;
+        p[cols * 11 + 100] = f32::INFINITY;
     }
     let (input, _) = net.prepare(std::slice::from_ref(&f)).unwrap();
     assert_eq!(input.prior.isnan().sum(Kind::Int64).int64_value(&[]), 0);
+    let at = |r: i64, c: i64| input.prior.double_value(&[0, 0, r, c]);
+    assert_eq!(at(0, 0), 0.25);
+    assert_eq!(at(0, 3), 0.25);
+    assert_eq!(at(10, 100), -0.5);
+    assert_eq!(
+        at(11, 100),
+        -0.5,
+        "an infinite cell is unknown, filled from its neighbour"
+    );
+    assert_eq!(at(12, 98), -0.5);
+    assert_eq!(at(127, 127), -0.5);
+    if let Some(p) = f.prior_elevation.as_mut() {
+        p.fill(f32::NAN);
+    }
+    let (input, _) = net.prepare(std::slice::from_ref(&f)).unwrap();
+    assert_eq!(input.prior.abs().sum(Kind::Double).double_value(&[]), 0.0);
 }
 
 #[test]

@@ -217,7 +217,7 @@ fn check_camera_count(sample: &SampleData, camera_names: &[String]) -> Result<()
 /// Decodes a sample into the network's input frame: the JPEGs as RGB8 images named by
 /// `camera_names` (the shard's camera order), intrinsics and camera poses as `f64`, the points
 /// (already in the sample frame, which is the gravity-aligned base frame) and the normalised
-/// prior elevation with unknown cells 0.
+/// prior elevation with unknown cells NaN.
 pub fn frame_from_sample(sample: &SampleData, camera_names: &[String]) -> Result<Frame, DataError> {
     check_camera_count(sample, camera_names)?;
     let cameras = camera_names
@@ -234,11 +234,9 @@ pub fn frame_from_sample(sample: &SampleData, camera_names: &[String]) -> Result
             })
         })
         .collect::<Result<Vec<_>, DataError>>()?;
-    // The network reads "unknown" as 0 (paper Section III-D's prior normalisation).
-    let prior = layer(sample, PRIOR_ELEVATION)?
-        .iter()
-        .map(|v| if v.is_finite() { *v } else { 0.0 })
-        .collect();
+    // Unknown cells stay NaN: the network fills them from the nearest known cell
+    // (`roadrunner::model::dense_prior`, paper Section III-D).
+    let prior = layer(sample, PRIOR_ELEVATION)?.to_vec();
     Ok(Frame {
         stamp_ns: sample.stamp_ns,
         cameras,

@@ -188,10 +188,10 @@ fn frames_hold_the_decoded_cameras_points_and_prior() {
         assert_eq!(frame.points, s.points);
         let prior = frame.prior_elevation.as_ref().unwrap();
         assert_eq!(prior.len(), 128 * 128);
-        assert!(prior.iter().all(|v| v.is_finite()));
+        // The stored prior goes in unchanged, unknown cells NaN: the network fills them.
         let layer = s.maps.layer("prior/elevation").unwrap();
         for (p, l) in prior.iter().zip(layer) {
-            assert_eq!(*p, if l.is_finite() { *l } else { 0.0 });
+            assert!(p.to_bits() == l.to_bits() || (p.is_nan() && l.is_nan()));
         }
     }
 }

@@ -24,6 +24,10 @@ use super::weights::LossWeights;
 use super::{DatasetError, FORMAT, normalise_elevation, sha256_hex};
 use crate::{HindsightConfig, HindsightError, HindsightFusion, LabelOutcome, SampleRequest};
 
+/// Revision of how a drive becomes samples, part of the drive cache key so that drives built by
+/// an earlier builder are rebuilt, not shared. 2: unknown prior-elevation cells are NaN, not 0.
+const BUILD_REVISION: u32 = 2;
+
 /// How samples are split.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum SplitRule {
@@ -216,7 +220,9 @@ pub fn build_snapshot(
             tracing::warn!(drive = %d.sensors.display(), "drive given twice (same content); added once");
             continue;
         }
-        let key = sha256_hex(format!("{FORMAT}\n{settings_json}\n{content}").as_bytes());
+        let key = sha256_hex(
+            format!("{FORMAT}\n{BUILD_REVISION}\n{settings_json}\n{content}").as_bytes(),
+        );
         if let Some(entry) = snapshot::cached_entry(root, &key) {
             tracing::info!(drive = %d.sensors.display(), "unchanged since an earlier build: shards shared");
             shared_recordings += 1;
@@ -460,28 +466,19 @@ impl Assembler<'_> {
         let online_here = online.map.resample(&geometry, Interpolation::Nearest);
         // The previous sample's X-Racer elevation stands in for the network's previous
         // prediction (paper Section III-D) when the dataset is made: it is what the vehicle knew
-        // one frame earlier, moved to the current pose. Without one (first sample, or more
-        // than a second since), the prior is 0, the normalised "no information" value.
+        // one frame earlier, moved to the current pose. Cells it did not know stay NaN (the
+        // network fills them from the nearest known cell); without a previous map (first
+        // sample, or more than a second since) every cell is unknown.
         let prior: Vec<f32> = match &self.prev_online {
             Some(p) if t.saturating_sub(p.map.timestamp_ns()) <= 1_000_000_000 => p
                 .map
                 .resample(&geometry, Interpolation::Nearest)
                 .layer("elevation")
                 .map_or_else(
-                    |_| vec![0.0; n],
-                    |e| {
-                        e.iter()
-                            .map(|v| {
-                                if v.is_nan() {
-                                    0.0
-                                } else {
-                                    normalise_elevation(*v)
-                                }
-                            })
-                            .collect()
-                    },
+                    |_| vec![f32::NAN; n],
+                    |e| e.iter().map(|v| normalise_elevation(*v)).collect(),
                 ),
-            _ => vec![0.0; n],
+            _ => vec![f32::NAN; n],
         };
         let truth = frame.truth.as_ref().and_then(|truth| {
             let odom_in_world = self.drive.odom_in_world_at(t)?;
