@@ -19,6 +19,8 @@ use tch::{Device, Tensor};
 pub const LABEL_ELEVATION: &str = "hindsight/elevation";
 /// The traversability label layer.
 pub const LABEL_TRAVERSABILITY: &str = "hindsight/traversability";
+/// The label's reliability layer (the window's maximum reliability, paper Algorithm 1).
+pub const LABEL_RELIABILITY: &str = "hindsight/reliability";
 /// The normalised prior-elevation input layer (paper Section III-D).
 pub const PRIOR_ELEVATION: &str = "prior/elevation";
 
@@ -286,6 +288,11 @@ pub struct TargetOptions {
     /// Elevation normalisation factor used to bin the elevation label; must be the one the
     /// snapshot's histogram was made with (`hindsight::dataset::ELEVATION_SCALE`, 0.05).
     pub elevation_scale: f64,
+    /// A traversability label supervises only where its reliability is at least this: below
+    /// Algorithm 1's confidence threshold no measurement was accepted and the label holds the
+    /// fusion's default (traversable, 0), not an observation. Use the snapshot's
+    /// `confidence_threshold`.
+    pub traversability_min_reliability: f32,
 }
 
 impl Default for TargetOptions {
@@ -294,16 +301,20 @@ impl Default for TargetOptions {
             weighting: true,
             // The paper's factor, as `ModelConfig::elevation_scale` and the dataset's histogram.
             elevation_scale: 0.05,
+            traversability_min_reliability: hindsight::HindsightConfig::paper()
+                .confidence_threshold,
         }
     }
 }
 
 impl TargetOptions {
-    /// The options a model config asks for (its loss-weighting ablation switch and scale).
-    pub fn from_config(cfg: &ModelConfig) -> Self {
+    /// The options a model config asks for (its loss-weighting ablation switch and scale) on a
+    /// snapshot whose labels were fused with `confidence_threshold`.
+    pub fn from_config(cfg: &ModelConfig, confidence_threshold: f32) -> Self {
         TargetOptions {
             weighting: cfg.ablation.loss_weighting,
             elevation_scale: cfg.elevation_scale,
+            traversability_min_reliability: confidence_threshold,
         }
     }
 }
@@ -336,7 +347,8 @@ fn histogram_weight(h: &WeightHistogram, v: f64) -> f32 {
 }
 
 /// The training targets of a sample from its `hindsight/*` label layers (paper Section III-E):
-/// a cell is valid for a layer when its label is finite; its weight is the snapshot histogram's
+/// a cell is valid for a layer when its label is finite (for traversability also its label
+/// reliability at least `traversability_min_reliability`); its weight is the snapshot histogram's
 /// weight of the label's bin (elevation binned by `clip(scale · e, −1, 1)`), or 1 with weighting
 /// off. Invalid cells get target 0 and weight 0, so the output holds no NaN.
 pub fn targets_from_sample(
@@ -358,15 +370,20 @@ pub fn targets_from_sample(
     let (rows, cols) = (g.rows(), g.cols());
     let elevation = layer(sample, LABEL_ELEVATION)?;
     let traversability = layer(sample, LABEL_TRAVERSABILITY)?;
+    let reliability = layer(sample, LABEL_RELIABILITY)?;
     let cells = rows * cols;
-    let n = cells.min(elevation.len()).min(traversability.len());
+    let n = cells
+        .min(elevation.len())
+        .min(traversability.len())
+        .min(reliability.len());
     if n != cells {
         return Err(DataError::Sample {
             stamp_ns: sample.stamp_ns,
             reason: format!(
-                "label layers hold {} and {} values, the {rows} x {cols} grid needs {cells}; rebuild the snapshot",
+                "label layers hold {}, {} and {} values, the {rows} x {cols} grid needs {cells}; rebuild the snapshot",
                 elevation.len(),
-                traversability.len()
+                traversability.len(),
+                reliability.len()
             ),
         });
     }
@@ -393,7 +410,8 @@ pub fn targets_from_sample(
             };
         }
         let r = traversability[i];
-        if r.is_finite() {
+        // NaN reliability compares false: no supervision.
+        if r.is_finite() && reliability[i] >= options.traversability_min_reliability {
             t.traversability[i] = r;
             t.traversability_weight[i] = if options.weighting {
                 histogram_weight(&weights.traversability, f64::from(r))

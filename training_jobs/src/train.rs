@@ -244,10 +244,8 @@ pub fn train(
     let mut net = RoadRunnerNet::new(&cfg, Some(&opts.trunk_weights), device)?;
     let (trunk_sha, _) = file_sha256(&opts.trunk_weights)?;
 
-    let targets = TargetOptions {
-        weighting: cfg.ablation.loss_weighting,
-        elevation_scale: cfg.elevation_scale,
-    };
+    let targets =
+        TargetOptions::from_config(&cfg, snapshot.manifest().settings.confidence_threshold);
     let load_bar = progress_bar(opts.progress, 0, "decode");
     let set = SampleSet::load_with_progress(
         &snapshot,

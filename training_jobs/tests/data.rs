@@ -209,12 +209,16 @@ fn targets_keep_the_labelled_cells_with_their_histogram_weights() {
     };
     // Every train sample's labelled cells, summed: exactly what the snapshot's histograms
     // counted (elevation over cells with a label elevation, traversability over those of them
-    // with a traversability label).
-    let (mut elev_cells, mut trav_cells) = (0u64, 0u64);
+    // with a traversability label at or above the confidence threshold).
+    assert_eq!(on.traversability_min_reliability, 0.5);
+    assert_eq!(snap.manifest().settings.confidence_threshold, 0.5);
+    let (mut elev_cells, mut trav_cells, mut default_cells) = (0u64, 0u64, 0u64);
     for s in &samples {
         let t = targets_from_sample(s, weights, &on).unwrap();
         let e = s.maps.layer("hindsight/elevation").unwrap();
         let r = s.maps.layer("hindsight/traversability").unwrap();
+        let rel = s.maps.layer("hindsight/reliability").unwrap();
+        let supervised = |i: usize| r[i].is_finite() && rel[i] >= 0.5;
         assert_eq!((t.rows, t.cols), (128, 128));
         assert_eq!(
             t.elevation_cells(),
@@ -222,14 +226,17 @@ fn targets_keep_the_labelled_cells_with_their_histogram_weights() {
         );
         assert_eq!(
             t.traversability_cells(),
-            r.iter().filter(|v| v.is_finite()).count()
+            (0..r.len()).filter(|&i| supervised(i)).count()
         );
         elev_cells += t.elevation_cells() as u64;
-        trav_cells += e
-            .iter()
-            .zip(r)
-            .filter(|(e, r)| e.is_finite() && r.is_finite())
+        trav_cells += (0..r.len())
+            .filter(|&i| e[i].is_finite() && supervised(i))
             .count() as u64;
+        // Below the threshold the label is the fusion's default, 0 (traversable).
+        for i in (0..r.len()).filter(|&i| r[i].is_finite() && !supervised(i)) {
+            assert_eq!(r[i], 0.0);
+            default_cells += 1;
+        }
         for v in [
             &t.elevation,
             &t.traversability,
@@ -245,7 +252,7 @@ fn targets_keep_the_labelled_cells_with_their_histogram_weights() {
                 assert_eq!(t.elevation[i], e[i]);
                 assert!((0.2..=5.0).contains(&t.elevation_weight[i]));
             }
-            if !r[i].is_finite() {
+            if !supervised(i) {
                 assert_eq!(
                     (t.traversability[i], t.traversability_weight[i]),
                     (0.0, 0.0)
@@ -264,10 +271,14 @@ fn targets_keep_the_labelled_cells_with_their_histogram_weights() {
             );
             assert_eq!(
                 plain.traversability_weight[i],
-                if r[i].is_finite() { 1.0 } else { 0.0 }
+                if supervised(i) { 1.0 } else { 0.0 }
             );
         }
     }
+    assert!(
+        default_cells > 0,
+        "the drive should leave some cells unconfirmed"
+    );
     assert_eq!(elev_cells, weights.elevation.counts.iter().sum::<u64>());
     assert_eq!(
         trav_cells,
@@ -284,8 +295,9 @@ fn targets_keep_the_labelled_cells_with_their_histogram_weights() {
         let b = ((v - h.min) / (h.max - h.min) * n as f64).floor();
         h.weights[(b.max(0.0) as usize).min(n - 1)] as f32
     };
+    let rel = s.maps.layer("hindsight/reliability").unwrap();
     let valid: Vec<usize> = (0..e.len())
-        .filter(|&i| e[i].is_finite() && r[i].is_finite())
+        .filter(|&i| e[i].is_finite() && r[i].is_finite() && rel[i] >= 0.5)
         .collect();
     assert!(valid.len() > 1000, "{} labelled cells", valid.len());
     // The riskiest cell and a spread of others.
@@ -308,8 +320,10 @@ fn targets_keep_the_labelled_cells_with_their_histogram_weights() {
             "cell {i}"
         );
     }
-    // The riskiest cell is rare: it weighs more than the dominant, safe bin.
-    assert!(t.traversability_weight[riskiest] > weights.traversability.weights[0] as f32);
+    // The riskiest cell is rarer than the dominant bin: it weighs more.
+    let h = &weights.traversability;
+    let dominant = (0..h.counts.len()).max_by_key(|&b| h.counts[b]).unwrap();
+    assert!(t.traversability_weight[riskiest] > h.weights[dominant] as f32);
 
     let bad = TargetOptions {
         elevation_scale: f64::NAN,
@@ -521,12 +535,12 @@ fn sample_sets_load_a_split_and_cap_it_evenly() {
         assert_eq!(s.frame.cameras.len(), 4);
         assert_eq!((s.targets.rows, s.targets.cols), (128, 128));
     }
-    // The same decoding as by hand.
+    // The same decoding as by hand (the prior compared bitwise: its unknown cells are NaN).
     let first = snap.samples(Split::Train).next().unwrap().unwrap();
     let names = camera_names(&snap);
-    assert_eq!(
-        all.get(0).unwrap().frame,
-        frame_from_sample(&first, &names).unwrap()
+    assert_same_frame(
+        &all.get(0).unwrap().frame,
+        &frame_from_sample(&first, &names).unwrap(),
     );
     assert!(all.get(n).is_none());
 
@@ -543,9 +557,9 @@ fn sample_sets_load_a_split_and_cap_it_evenly() {
     assert_eq!(capped.len(), 5);
     let idx: Vec<usize> = capped.iter().map(|s| s.key.index).collect();
     assert_eq!(idx, (0..5).map(|i| i * n / 5).collect::<Vec<_>>());
-    assert_eq!(
-        capped.get(2).unwrap().frame,
-        all.get(2 * n / 5).unwrap().frame
+    assert_same_frame(
+        &capped.get(2).unwrap().frame,
+        &all.get(2 * n / 5).unwrap().frame,
     );
 
     let val = SampleSet::load(&snap, Split::Val, &cfg, &LoadOptions::default()).unwrap();
@@ -565,4 +579,18 @@ fn sample_sets_load_a_split_and_cap_it_evenly() {
         err.contains("--preset cpu") && err.contains("--preset paper"),
         "{err}"
     );
+}
+
+/// Frames equal field by field, the prior compared bitwise (its unknown cells are NaN).
+fn assert_same_frame(a: &roadrunner::Frame, b: &roadrunner::Frame) {
+    let bits = |f: &roadrunner::Frame| -> Option<Vec<u32>> {
+        f.prior_elevation
+            .as_ref()
+            .map(|p| p.iter().map(|v| v.to_bits()).collect())
+    };
+    assert_eq!(bits(a), bits(b));
+    let (mut a, mut b) = (a.clone(), b.clone());
+    a.prior_elevation = None;
+    b.prior_elevation = None;
+    assert_eq!(a, b);
 }

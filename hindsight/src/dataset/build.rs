@@ -357,7 +357,11 @@ fn loss_weights(root: &Path, m: &Manifest, bins: usize) -> Result<LossWeights, D
                     .maps
                     .layer("hindsight/traversability")
                     .map_err(grid_err)?;
-                w.add_label(e, t);
+                let r = sample
+                    .maps
+                    .layer("hindsight/reliability")
+                    .map_err(grid_err)?;
+                w.add_label(e, t, r, m.settings.confidence_threshold);
             }
         }
     }

@@ -122,15 +122,26 @@ impl LossWeights {
         })
     }
 
-    /// Counts one label: the cells with a label elevation (the cells Algorithm 1 labelled).
-    pub fn add_label(&mut self, elevation: &[f32], traversability: &[f32]) {
-        for (e, t) in elevation.iter().zip(traversability) {
+    /// Counts one label: the elevation of the cells with a label elevation (the cells
+    /// Algorithm 1 labelled), the traversability of those of them whose label reliability is at
+    /// least `confidence_threshold` (below it the label is the fusion's default, not a
+    /// measurement, and the training job does not supervise it either).
+    pub fn add_label(
+        &mut self,
+        elevation: &[f32],
+        traversability: &[f32],
+        reliability: &[f32],
+        confidence_threshold: f32,
+    ) {
+        for ((e, t), r) in elevation.iter().zip(traversability).zip(reliability) {
             if e.is_nan() {
                 continue;
             }
             self.elevation
                 .add(f64::from(super::normalise_elevation(*e)));
-            self.traversability.add(f64::from(*t));
+            if *r >= confidence_threshold {
+                self.traversability.add(f64::from(*t));
+            }
         }
     }
 
@@ -195,10 +206,17 @@ mod tests {
     #[test]
     fn labels_count_only_labelled_cells_with_normalised_elevation() {
         let mut w = LossWeights::new(2).unwrap();
-        w.add_label(&[f32::NAN, -2.0, 30.0], &[0.9, 0.0, 1.0]);
+        w.add_label(
+            &[f32::NAN, -2.0, 30.0, 1.0],
+            &[0.9, 0.0, 1.0, 0.0],
+            &[1.0, 0.6, 0.5, 0.4],
+            0.5,
+        );
         w.finish();
+        // The fourth cell's reliability is below the threshold: its elevation counts, its
+        // default traversability does not.
         assert_eq!(w.traversability.counts, vec![1, 1]);
-        // −2 m → −0.1 (lower bin), 30 m → clipped to 1 (upper bin).
-        assert_eq!(w.elevation.counts, vec![1, 1]);
+        // −2 m → −0.1 (lower bin), 30 m → clipped to 1 and 1 m → 0.05 (upper bin).
+        assert_eq!(w.elevation.counts, vec![1, 2]);
     }
 }
