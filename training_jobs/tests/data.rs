@@ -264,10 +264,10 @@ fn targets_keep_the_labelled_cells_with_their_histogram_weights() {
         let plain = targets_from_sample(s, weights, &off).unwrap();
         assert_eq!(plain.elevation, t.elevation);
         assert_eq!(plain.traversability, t.traversability);
-        for i in 0..e.len() {
+        for (i, ei) in e.iter().enumerate() {
             assert_eq!(
                 plain.elevation_weight[i],
-                if e[i].is_finite() { 1.0 } else { 0.0 }
+                if ei.is_finite() { 1.0 } else { 0.0 }
             );
             assert_eq!(
                 plain.traversability_weight[i],
