@@ -718,6 +718,10 @@ pub fn dense_prior(prior: &[f32], rows: i64, cols: i64) -> Vec<f32> {
             }
         })
         .collect();
+    // A dense prior (the edge's own previous prediction) needs no distance transform.
+    if !dense.iter().any(|v| v.is_nan()) {
+        return dense;
+    }
     gridmap::filter::inpaint_nearest(&mut dense, rows as usize, cols as usize, None);
     for v in &mut dense {
         if v.is_nan() {
