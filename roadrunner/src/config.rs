@@ -49,6 +49,12 @@ pub struct DecoderConfig {
     /// Channels of the upsampling path: after fusing 1/8 into 1/2, and at the full grid (LSS's
     /// BEV encoder: 256 and 128). The full-grid convolution is the decoder's largest cost.
     pub up_channels: [i64; 2],
+    /// Whether the prior elevation and its local relief join the last convolution at the full
+    /// grid. Everything else in the decoder runs at 1/2 of the grid or coarser, and X-Racer's
+    /// step and roughness risks (which the labels inherit) live at single cells; artifacts
+    /// written before this switch existed decode without it.
+    #[serde(default)]
+    pub prior_skip: bool,
 }
 
 /// Which outputs the paper's 5x5 median filter smooths (Section III-D: "to enforce a smooth
@@ -209,6 +215,7 @@ impl ModelConfig {
             decoder: DecoderConfig {
                 channels: [64, 128, 256],
                 up_channels: [256, 128],
+                prior_skip: true,
             },
             elevation_scale: 0.05,
             median: MedianTarget::Both,
@@ -243,6 +250,7 @@ impl ModelConfig {
             decoder: DecoderConfig {
                 channels: [16, 32, 64],
                 up_channels: [32, 16],
+                prior_skip: true,
             },
             ..Self::paper()
         }

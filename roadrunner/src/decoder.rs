@@ -66,6 +66,27 @@ pub struct ResidualDecoder {
     up1b: ConvBnRelu,
     up2: ConvBnRelu,
     head: nn::Conv2D,
+    prior_skip: bool,
+}
+
+/// Channels of [`prior_skip_features`].
+pub const PRIOR_SKIP_CHANNELS: i64 = 2;
+
+/// Relief scale: a cell 0.25 m above its 5 x 5 neighbourhood's mean reads 1, so a 0.5 m step
+/// (the height of X-Racer's fatal step risk) enters the skip at order one instead of as the
+/// 0.025 it is in the normalised prior.
+const RELIEF_SCALE_M: f64 = 0.25;
+
+/// The full-grid features the decoders' last convolution sees when `prior_skip` is on: the
+/// normalised prior (B x 1 x H x W) and its local relief (metres above the 5 x 5 mean, edges
+/// replicated, over [`RELIEF_SCALE_M`], clipped to ±4).
+pub fn prior_skip_features(prior: &Tensor, elevation_scale: f64) -> Result<Tensor, tch::TchError> {
+    let metres = prior / elevation_scale;
+    let mean = metres
+        .f_pad([2, 2, 2, 2], "replicate", None)?
+        .f_avg_pool2d([5, 5], [1, 1], [0, 0], false, true, None::<i64>)?;
+    let relief = ((metres - mean) / RELIEF_SCALE_M).f_clamp(-4.0, 4.0)?;
+    Tensor::f_cat(&[prior, &relief], 1)
 }
 
 impl ResidualDecoder {
@@ -73,6 +94,11 @@ impl ResidualDecoder {
     pub fn new(p: &nn::Path, cin: i64, cfg: &DecoderConfig, outputs: i64) -> Self {
         let [c1, c2, c3] = cfg.channels;
         let [u1, u2] = cfg.up_channels;
+        let skip = if cfg.prior_skip {
+            PRIOR_SKIP_CHANNELS
+        } else {
+            0
+        };
         ResidualDecoder {
             stem: ConvBnRelu::new(&(p / "stem"), cin, c1, 3, 2),
             stage1: [
@@ -89,8 +115,9 @@ impl ResidualDecoder {
             ],
             up1a: ConvBnRelu::new(&(p / "up1a"), c3 + c1, u1, 3, 1),
             up1b: ConvBnRelu::new(&(p / "up1b"), u1, u1, 3, 1),
-            up2: ConvBnRelu::new(&(p / "up2"), u1, u2, 3, 1),
+            up2: ConvBnRelu::new(&(p / "up2"), u1 + skip, u2, 3, 1),
             head: nn::conv2d(p / "head", u2, outputs, 1, Default::default()),
+            prior_skip: cfg.prior_skip,
         }
     }
 
@@ -118,8 +145,14 @@ impl ResidualDecoder {
         });
     }
 
-    /// Decodes fused features B x C_in x H x W into B x outputs x H x W.
-    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor, tch::TchError> {
+    /// Decodes fused features B x C_in x H x W into B x outputs x H x W; `skip` is
+    /// [`prior_skip_features`] when the decoder was built with `prior_skip`.
+    pub fn forward_t(
+        &self,
+        x: &Tensor,
+        skip: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor, tch::TchError> {
         let size = x.size();
         let (h, w) = (size[2], size[3]);
         let x1 = self.stem.forward_t(x, train);
@@ -132,7 +165,21 @@ impl ResidualDecoder {
         let up = x3.f_upsample_bilinear2d([s1[2], s1[3]], true, None, None)?;
         let y = Tensor::f_cat(&[&up, &x1], 1)?;
         let y = self.up1b.forward_t(&self.up1a.forward_t(&y, train), train);
-        let y = y.f_upsample_bilinear2d([h, w], true, None, None)?;
+        let mut y = y.f_upsample_bilinear2d([h, w], true, None, None)?;
+        match (self.prior_skip, skip) {
+            (true, Some(s)) => y = Tensor::f_cat(&[&y, s], 1)?,
+            (false, None) => {}
+            (true, None) => {
+                return Err(tch::TchError::Shape(
+                    "this decoder takes the prior skip features".into(),
+                ));
+            }
+            (false, Some(_)) => {
+                return Err(tch::TchError::Shape(
+                    "this decoder was built without the prior skip".into(),
+                ));
+            }
+        }
         Ok(self.head.forward(&self.up2.forward_t(&y, train)))
     }
 }
@@ -182,10 +229,55 @@ mod tests {
         let cfg = DecoderConfig {
             channels: [8, 16, 24],
             up_channels: [16, 8],
+            prior_skip: true,
         };
         let d = ResidualDecoder::new(&vs.root(), 5, &cfg, 2);
         let x = Tensor::randn([2, 5, 37, 50], (Kind::Float, Device::Cpu));
-        let y = d.forward_t(&x, false).unwrap();
+        let prior = Tensor::randn([2, 1, 37, 50], (Kind::Float, Device::Cpu)) * 0.01;
+        let skip = prior_skip_features(&prior, 0.05).unwrap();
+        let y = d.forward_t(&x, Some(&skip), false).unwrap();
         assert_eq!(y.size(), [2, 2, 37, 50]);
+        // A decoder built with the skip refuses to run without it, and one without refuses it.
+        assert!(d.forward_t(&x, None, false).is_err());
+        let plain = ResidualDecoder::new(
+            &vs.root().sub("plain"),
+            5,
+            &DecoderConfig {
+                prior_skip: false,
+                ..cfg
+            },
+            2,
+        );
+        assert_eq!(
+            plain.forward_t(&x, None, false).unwrap().size(),
+            [2, 2, 37, 50]
+        );
+        assert!(plain.forward_t(&x, Some(&skip), false).is_err());
+    }
+
+    #[test]
+    fn relief_reads_a_step_in_quarter_metres() {
+        // A 0.5 m step at column 5 of a flat 10 x 10 prior, normalised by 0.05.
+        let v: Vec<f32> = (0..100)
+            .map(|i| if i % 10 < 5 { 0.0 } else { 0.5 * 0.05 })
+            .collect();
+        let prior = Tensor::from_slice(&v).view([1, 1, 10, 10]);
+        let f = prior_skip_features(&prior, 0.05).unwrap();
+        assert_eq!(f.size(), [1, 2, 10, 10]);
+        let relief = f.get(0).get(1);
+        let at = |c: i64| relief.double_value(&[4, c]);
+        // Far from the step the cell equals its neighbourhood's mean.
+        assert!(at(0).abs() < 1e-5 && at(9).abs() < 1e-5);
+        // Next to the step: 2 of 5 columns are 0.5 m higher (low side), 2 of 5 lower (high).
+        assert!((at(4) - (-0.2 / 0.25)).abs() < 1e-5, "{}", at(4));
+        assert!((at(5) - (0.2 / 0.25)).abs() < 1e-5, "{}", at(5));
+        // The first channel is the prior itself.
+        assert_eq!(
+            (f.get(0).get(0) - prior.get(0).get(0))
+                .abs()
+                .max()
+                .double_value(&[]),
+            0.0
+        );
     }
 }

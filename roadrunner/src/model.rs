@@ -12,7 +12,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::bev_pool::BevPoolPlan;
 use crate::config::{ConfigError, MedianTarget, ModelConfig};
-use crate::decoder::{ResidualDecoder, median_filter};
+use crate::decoder::{ResidualDecoder, median_filter, prior_skip_features};
 use crate::efficientnet::{ImageTrunk, TrunkError, TrunkFeatures, WeightsError};
 use crate::frame::{Frame, ImageError, image_tensor};
 use crate::frustum::CameraGeometry;
@@ -631,16 +631,22 @@ impl RoadRunnerNet {
         parts.push(input.prior.shallow_clone());
         let t0 = Instant::now();
         let fused = Tensor::f_cat(&parts, 1)?;
+        let skip = if cfg.decoder.prior_skip {
+            Some(prior_skip_features(&input.prior, cfg.elevation_scale)?)
+        } else {
+            None
+        };
+        let skip = skip.as_ref();
         let (residual, trav_logit) = match &self.decoders {
             Decoders::Separate {
                 elevation,
                 traversability,
             } => (
-                elevation.forward_t(&fused, train)?,
-                traversability.forward_t(&fused, train)?,
+                elevation.forward_t(&fused, skip, train)?,
+                traversability.forward_t(&fused, skip, train)?,
             ),
             Decoders::Common(d) => {
-                let y = d.forward_t(&fused, train)?;
+                let y = d.forward_t(&fused, skip, train)?;
                 (y.f_narrow(1, 0, 1)?, y.f_narrow(1, 1, 1)?)
             }
         };

@@ -239,7 +239,14 @@ pub fn train(
     let mut cfg = ModelConfig::preset(&opts.preset)?;
     cfg.ablation = Ablation::named(&opts.ablation)?;
     cfg.validate()?;
-    let key = opts.resume_key(snapshot.id());
+    // The preset's sizes are part of the key: a checkpoint written by a build with another
+    // architecture under the same preset name must not be resumed into this one.
+    let arch = serde_json::to_vec(&cfg).map_err(|e| TrainError::Options(format!("config: {e}")))?;
+    let arch: String = Sha256::digest(&arch)[..6]
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    let key = format!("{}|{arch}", opts.resume_key(snapshot.id()));
     tch::manual_seed(opts.seed as i64);
     let mut net = RoadRunnerNet::new(&cfg, Some(&opts.trunk_weights), device)?;
     let (trunk_sha, _) = file_sha256(&opts.trunk_weights)?;
