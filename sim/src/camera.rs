@@ -561,12 +561,21 @@ fn srgb_encode(linear: f32) -> u8 {
     (s * 255.0 + 0.5) as u8
 }
 
-/// [`srgb_encode`] by table: the smallest linear value of each 8-bit code, searched in 8
-/// comparisons instead of a `powf` per channel (the encoding is monotonic, so the code of `l`
-/// is the number of thresholds at or below it).
+/// Buckets of [`srgb_encode_fast`]'s index over `[0, 1)`: the steepest part of the encoding is
+/// under one code per 1/4096, so a bucket holds at most one code boundary.
+const SRGB_BUCKETS: usize = 4096;
+
+/// [`srgb_encode`] by table: the smallest linear value of each 8-bit code (the encoding is
+/// monotonic, so the code of `l` is the number of thresholds at or below it), found from the
+/// count at the start of `l`'s bucket and a compare or two instead of a `powf` per channel.
 fn srgb_encode_fast(linear: f32) -> u8 {
-    static THRESHOLDS: std::sync::OnceLock<[f32; 255]> = std::sync::OnceLock::new();
-    let t = THRESHOLDS.get_or_init(|| {
+    struct Tables {
+        thresholds: [f32; 255],
+        /// Thresholds at or below each bucket's start `b / SRGB_BUCKETS`.
+        base: [u8; SRGB_BUCKETS],
+    }
+    static TABLES: std::sync::OnceLock<Tables> = std::sync::OnceLock::new();
+    let tables = TABLES.get_or_init(|| {
         let mut t = [0.0f32; 255];
         for (i, slot) in t.iter_mut().enumerate() {
             let code = i as u8 + 1;
@@ -582,9 +591,29 @@ fn srgb_encode_fast(linear: f32) -> u8 {
             }
             *slot = f32::from_bits(lo);
         }
-        t
+        let mut base = [0u8; SRGB_BUCKETS];
+        for (b, slot) in base.iter_mut().enumerate() {
+            let start = b as f32 / SRGB_BUCKETS as f32;
+            *slot = t.partition_point(|&x| x <= start) as u8;
+        }
+        Tables {
+            thresholds: t,
+            base,
+        }
     });
-    t.partition_point(|&x| x <= linear) as u8
+    // NaN and everything at or below zero encode as 0, like the clamp of the formula.
+    if linear.is_nan() || linear <= 0.0 {
+        return 0;
+    }
+    if linear >= 1.0 {
+        return 255;
+    }
+    // Scaling by a power of two is exact, so `linear` lies in its bucket exactly.
+    let mut code = tables.base[(linear * SRGB_BUCKETS as f32) as usize] as usize;
+    while code < 255 && tables.thresholds[code] <= linear {
+        code += 1;
+    }
+    code as u8
 }
 
 /// Per-frame lighting constants, computed once so the per-pixel work is only the rays.
@@ -817,29 +846,37 @@ impl CameraRenderer {
         if self.exposure.len() != self.rig.cameras.len() {
             self.exposure.resize(self.rig.cameras.len(), None);
         }
-        let ae = self.config.exposure;
-        let mut frames = Vec::with_capacity(self.rig.cameras.len());
-        for (cam, state) in self.rig.cameras.iter().zip(self.exposure.iter_mut()) {
-            let frame = render_camera(
-                cam,
-                scene,
-                vehicle_pose,
-                &self.config,
-                frame_index,
-                stamp_ns,
-                *state,
-            );
-            let stream = Stream::new(self.config.seed, name_id(&cam.name), frame_index);
-            let gap = (frame.target_exposure / frame.exposure).ln();
-            let mut next = frame.exposure * (ae.adaptation.clamp(0.0, 1.0) * gap).exp();
-            if stream.uniform(0, P_EXPOSURE_JUMP) < f64::from(ae.jump_probability) {
-                let stops = (stream.uniform(0, P_EXPOSURE_SIZE) * 2.0 - 1.0) as f32;
-                next *= (stops * ae.jump_max_stops).exp2();
-            }
-            *state = Some(next.clamp(ae.min_exposure, ae.max_exposure));
-            frames.push(frame);
-        }
-        frames
+        let config = &self.config;
+        let ae = config.exposure;
+        // The cameras render side by side: each frame's serial steps (metering, the
+        // segmentation frame) and the tail of its row loop then overlap another camera's rows.
+        // Every camera has its own exposure state and random streams, so the frames are the
+        // same as rendered one after another.
+        self.rig
+            .cameras
+            .par_iter()
+            .zip(self.exposure.par_iter_mut())
+            .map(|(cam, state)| {
+                let frame = render_camera(
+                    cam,
+                    scene,
+                    vehicle_pose,
+                    config,
+                    frame_index,
+                    stamp_ns,
+                    *state,
+                );
+                let stream = Stream::new(config.seed, name_id(&cam.name), frame_index);
+                let gap = (frame.target_exposure / frame.exposure).ln();
+                let mut next = frame.exposure * (ae.adaptation.clamp(0.0, 1.0) * gap).exp();
+                if stream.uniform(0, P_EXPOSURE_JUMP) < f64::from(ae.jump_probability) {
+                    let stops = (stream.uniform(0, P_EXPOSURE_SIZE) * 2.0 - 1.0) as f32;
+                    next *= (stops * ae.jump_max_stops).exp2();
+                }
+                *state = Some(next.clamp(ae.min_exposure, ae.max_exposure));
+                frame
+            })
+            .collect()
     }
 }
 

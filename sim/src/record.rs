@@ -29,6 +29,7 @@ use std::thread::JoinHandle;
 use gridmap::recording::{RecordingError, RecordingSummary, RecordingWriter, WriterOptions};
 use gridmap::{GridGeometry, LayerEncoding, MapFrame, PlanarPose};
 use nalgebra::{Isometry3, Point2};
+use rayon::prelude::*;
 use rr_proto::foxglove::{FrameTransform, Pose, PoseInFrame, Quaternion, Vector3};
 use rr_proto::roadrunner::v1 as pb;
 use rr_proto::timestamp_from_nanos;
@@ -669,64 +670,96 @@ impl Drive {
                 )?;
             }
 
-            if k % camera_every == 0 {
-                let frames = renderer.render(&scene_at(t), &sample.truth, camera_frames, stamp);
-                for (cam, frame) in renderer.rig.cameras.iter().zip(&frames) {
+            let camera_due = k % camera_every == 0;
+            // A sweep is written once it has finished turning, stamped with its start time.
+            let mut sweeps = Vec::new();
+            while next_sweep + lidar_period <= t + 1e-9 {
+                sweeps.push(SweepTime {
+                    start_s: next_sweep,
+                    stamp_ns: ns(next_sweep),
+                    index: lidar_sweeps,
+                });
+                lidar_sweeps += 1;
+                next_sweep += lidar_period;
+            }
+            let truth_due = truth_every.is_some_and(|every| k % every == 0);
+            // The tick's camera frames, sweeps and truth map are independent of each other, so
+            // they are made side by side (each is parallel inside, but each also has serial
+            // steps and a tail that would leave a core idle); they are written in the order
+            // they always were, so the recording is the same byte for byte.
+            let (frames, (scans, truth)) = rayon::join(
+                || -> Result<Vec<_>, SimError> {
+                    if !camera_due {
+                        return Ok(Vec::new());
+                    }
+                    let frames = renderer.render(&scene_at(t), &sample.truth, camera_frames, stamp);
+                    frames
+                        .par_iter()
+                        .map(|frame| Ok((frame.to_jpeg(c.jpeg_quality)?, frame.labels_png()?)))
+                        .collect()
+                },
+                || {
+                    rayon::join(
+                        || -> Vec<Vec<_>> {
+                            sweeps
+                                .iter()
+                                .map(|sweep| {
+                                    lidars
+                                        .scan(&scene_at(sweep.start_s), &pose_at, *sweep)
+                                        .par_iter()
+                                        .map(|scan| (scan.lidar.clone(), scan.to_point_cloud()))
+                                        .collect()
+                                })
+                                .collect()
+                        },
+                        || -> Result<Option<pb::MapSet>, SimError> {
+                            if !truth_due {
+                                return Ok(None);
+                            }
+                            let every = truth_every.unwrap_or(1);
+                            let p = sample.truth.translation.vector;
+                            let geometry = GridGeometry::square(
+                                c.truth_size_m,
+                                c.truth_resolution_m,
+                                PlanarPose::new(p.x, p.y, p.z, 0.0),
+                                MapFrame::YawFixed,
+                            )
+                            .map_err(WorldError::from)?;
+                            let mut truth = world.truth_map(&geometry)?;
+                            truth.set_timestamp_ns(stamp);
+                            Ok(Some(truth.to_map_set(
+                                "world",
+                                "sim",
+                                pb::map_source::Kind::SimTruth(pb::SimTruthSource {
+                                    world: self.world.to_string(),
+                                }),
+                                k / every,
+                                |_| LayerEncoding::Float32,
+                            )))
+                        },
+                    )
+                },
+            );
+            if camera_due {
+                for (cam, (image, labels)) in renderer.rig.cameras.iter().zip(frames?) {
                     let base = format!("/camera/{}", cam.name);
-                    writer.write(
-                        &format!("{base}/image"),
-                        stamp,
-                        &frame.to_jpeg(c.jpeg_quality)?,
-                    )?;
+                    writer.write(&format!("{base}/image"), stamp, &image)?;
                     writer.write(
                         &format!("{base}/calibration"),
                         stamp,
                         &cam.calibration(stamp),
                     )?;
-                    writer.write(&format!("{base}/semantic"), stamp, &frame.labels_png()?)?;
+                    writer.write(&format!("{base}/semantic"), stamp, &labels)?;
                 }
                 camera_frames += 1;
                 progress(t);
             }
-            // A sweep is written once it has finished turning, stamped with its start time.
-            while next_sweep + lidar_period <= t + 1e-9 {
-                let sweep = SweepTime {
-                    start_s: next_sweep,
-                    stamp_ns: ns(next_sweep),
-                    index: lidar_sweeps,
-                };
-                for scan in lidars.scan(&scene_at(next_sweep), &pose_at, sweep) {
-                    writer.write(
-                        &format!("/lidar/{}/points", scan.lidar),
-                        stamp,
-                        &scan.to_point_cloud(),
-                    )?;
+            for sweep in scans {
+                for (lidar, cloud) in sweep {
+                    writer.write(&format!("/lidar/{lidar}/points"), stamp, &cloud)?;
                 }
-                lidar_sweeps += 1;
-                next_sweep += lidar_period;
             }
-            if let Some(every) = truth_every
-                && k % every == 0
-            {
-                let p = sample.truth.translation.vector;
-                let geometry = GridGeometry::square(
-                    c.truth_size_m,
-                    c.truth_resolution_m,
-                    PlanarPose::new(p.x, p.y, p.z, 0.0),
-                    MapFrame::YawFixed,
-                )
-                .map_err(WorldError::from)?;
-                let mut truth = world.truth_map(&geometry)?;
-                truth.set_timestamp_ns(stamp);
-                let msg = truth.to_map_set(
-                    "world",
-                    "sim",
-                    pb::map_source::Kind::SimTruth(pb::SimTruthSource {
-                        world: self.world.to_string(),
-                    }),
-                    k / every,
-                    |_| LayerEncoding::Float32,
-                );
+            if let Some(msg) = truth? {
                 writer.write("/truth/map", stamp, &msg)?;
             }
         }

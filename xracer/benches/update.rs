@@ -28,6 +28,19 @@ fn peak_rss_mib() -> f64 {
         .map_or(f64::NAN, |kib| kib / 1024.0)
 }
 
+/// CPU time (user + system) of the process so far, seconds (Linux; clock ticks of 10 ms).
+fn process_cpu_s() -> f64 {
+    std::fs::read_to_string("/proc/self/stat")
+        .ok()
+        .and_then(|s| {
+            // Fields after the parenthesised command name: utime and stime are the 12th and 13th.
+            let rest = s.rsplit_once(')')?.1;
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            Some((f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?) / 100.0)
+        })
+        .unwrap_or(f64::NAN)
+}
+
 fn quantile(v: &[f64], q: f64) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
@@ -90,6 +103,7 @@ fn run(name: &str, rig: LidarRig, config: XRacerConfig, sweeps: u64, warmup: u64
     let mut next_odom = 0u64;
     let mut times = Vec::new();
     let mut parts = xracer::UpdateTimings::default();
+    let mut cpu_s = 0.0;
     for (k, (t0, labels, clouds)) in inputs.iter().enumerate() {
         // Odometry at 100 Hz up to the end of this sweep, as a live vehicle would have it.
         while (next_odom as f64) * 0.01 <= t0 + 0.1 + 1e-9 {
@@ -99,6 +113,7 @@ fn run(name: &str, rig: LidarRig, config: XRacerConfig, sweeps: u64, warmup: u64
             next_odom += 1;
         }
         let started = Instant::now();
+        let cpu0 = process_cpu_s();
         for img in labels {
             xr.add_semantic_image(img)
                 .unwrap_or_else(|e| panic!("labels: {e}"));
@@ -111,9 +126,11 @@ fn run(name: &str, rig: LidarRig, config: XRacerConfig, sweeps: u64, warmup: u64
             .maps(stamp(t0 + 0.1))
             .unwrap_or_else(|e| panic!("maps: {e}"));
         let ms = started.elapsed().as_secs_f64() * 1e3;
+        let cpu = process_cpu_s() - cpu0;
         std::hint::black_box(&maps);
         if k as u64 >= warmup {
             times.push(ms);
+            cpu_s += cpu;
             let t = xr.last_timings();
             parts.points_ms += t.points_ms;
             parts.integrate_ms += t.integrate_ms;
@@ -124,14 +141,16 @@ fn run(name: &str, rig: LidarRig, config: XRacerConfig, sweeps: u64, warmup: u64
     }
     let g = xr.config();
     let n = times.len().max(1) as f64;
+    let cores_busy = cpu_s / (times.iter().sum::<f64>() / 1e3);
     println!(
-        "| {name} | {:.0} m at {} m ({} cells) | {points} | {} | {:.1} | {:.1} | {:.1} / {:.1} / {:.1} / {:.1} / {:.1} | {:.0} | {:.0} |",
+        "| {name} | {:.0} m at {} m ({} cells) | {points} | {} | {:.1} | {:.1} | {:.2} | {:.1} / {:.1} / {:.1} / {:.1} / {:.1} | {:.0} | {:.0} |",
         g.size_m,
         g.resolution_m,
         g.cells() * g.cells(),
         times.len(),
         quantile(&times, 0.5),
         quantile(&times, 0.99),
+        cores_busy,
         parts.points_ms / n,
         parts.integrate_ms / n,
         parts.extract_ms / n,
@@ -149,9 +168,9 @@ fn main() {
         "\n### X-Racer update latency (oak-savanna:7 trail, 8 m/s, 3 LiDARs + 4 label images)\n"
     );
     println!(
-        "| preset | map | points per update | updates | p50 ms | p99 ms | mean ms: points / voxels / columns / fill / risk | voxel map MiB | peak RSS MiB |"
+        "| preset | map | points per update | updates | p50 ms | p99 ms | cores busy | mean ms: points / voxels / columns / fill / risk | voxel map MiB | peak RSS MiB |"
     );
-    println!("|---|---|---:|---:|---:|---:|---|---:|---:|");
+    println!("|---|---|---:|---:|---:|---:|---:|---|---:|---:|");
     run("cpu", LidarRig::cpu(1), XRacerConfig::cpu(), sweeps, warmup);
     run(
         "paper",
