@@ -682,7 +682,7 @@ impl Drive {
                 lidar_sweeps += 1;
                 next_sweep += lidar_period;
             }
-            let truth_due = truth_every.is_some_and(|every| k % every == 0);
+            let truth_due = truth_every.filter(|every| k % every == 0);
             // The tick's camera frames, sweeps and truth map are independent of each other, so
             // they are made side by side (each is parallel inside, but each also has serial
             // steps and a tail that would leave a core idle); they are written in the order
@@ -713,10 +713,9 @@ impl Drive {
                                 .collect()
                         },
                         || -> Result<Option<pb::MapSet>, SimError> {
-                            if !truth_due {
+                            let Some(every) = truth_due else {
                                 return Ok(None);
-                            }
-                            let every = truth_every.unwrap_or(1);
+                            };
                             let p = sample.truth.translation.vector;
                             let geometry = GridGeometry::square(
                                 c.truth_size_m,
