@@ -18,9 +18,7 @@
 //! 3. **Mapping** ([`VoxelMap`]): a vehicle-centred ring buffer of columns of `resolution_m`
 //!    voxels (`size_m x size_m x height_m`), addressed by world cell so that rolling with the
 //!    vehicle moves no data. Each voxel holds a decayed hit weight `w`, the decayed sum of hit
-//!    heights and the decayed sums of its class votes weighted by each class's hard-obstacle,
-//!    soft-obstacle and vegetation weight (all that steps 4 and 5 read of the per-class votes,
-//!    since the sums are linear in them); evidence halves every `decay_half_life_s`:
+//!    heights and decayed per-class votes; evidence halves every `decay_half_life_s`:
 //!    `w(t) = Σ_hits 2^(−(t − t_hit)/T½)`. Its occupancy probability is `p = 1 − exp(−w)` (a
 //!    Poisson evidence model), occupied when `w ≥ occupied_weight`. Free space is not ray-traced:
 //!    decay clears what is no longer seen (moving actors leave a short trail).
@@ -392,10 +390,6 @@ impl XRacer {
             config.resolution_m,
             cells + 2 * pad,
             config.decay_half_life_s,
-            config
-                .vegetation_classes
-                .iter()
-                .fold(0, |m, &k| m | (1u32 << (k as u32).min(31))),
         );
         map.set_extract_params(extract_params(&config));
         Ok(Self {
@@ -876,6 +870,10 @@ fn extract_params(c: &XRacerConfig) -> ExtractParams {
         obstacle_height_m: c.obstacle_height_m as f32,
         unlabelled_hard: c.unlabelled_hard as f32,
         reliability_points: c.reliability_points as f32,
+        vegetation_mask: c
+            .vegetation_classes
+            .iter()
+            .fold(0, |m, &k| m | (1u32 << (k as u32).min(31))),
     }
 }
 

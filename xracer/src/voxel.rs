@@ -5,16 +5,16 @@ use rayon::prelude::*;
 use sim::scene::SemanticClass;
 use sim::world::class_obstacle_probabilities;
 
-/// Number of semantic labels the voxel map weighs as obstacle or vegetation (`SemanticClass` values 0..=13).
+/// Number of semantic labels a voxel keeps evidence for (`SemanticClass` values 0..=13).
 pub const NUM_CLASSES: usize = 14;
 
 /// Label of a point no camera saw.
 pub const UNLABELLED: u8 = u8::MAX;
 
 /// One occupied voxel: decayed hit weight and decayed sum of hit heights above the voxel floor,
-/// as of time `t`, and the decayed sums of its class votes that the extraction reads. Per-class
-/// votes are not kept: the risk needs only the hard, soft and vegetation shares, and decaying 14
-/// votes on every hit was the integration's largest cost (and a heap vector per column).
+/// as of time `t`. Its decayed per-class votes live in the column's parallel `classes` vector:
+/// the extraction walks every voxel of every column but reads votes only for the surface and
+/// obstacle voxels, and 16-byte voxels keep that walk in cache.
 #[derive(Debug, Clone, Copy)]
 struct Voxel {
     iz: i32,
@@ -22,12 +22,14 @@ struct Voxel {
     w: f32,
     sum_dz: f32,
     /// Decayed Σ of the votes (labelled hits), and of the votes weighted by the class's hard and
-    /// soft obstacle probability and by whether the class is vegetation that hides the ground.
+    /// soft obstacle probability: what the risk needs from the votes, kept hot.
     labelled: f32,
     hard: f32,
     soft: f32,
-    veg: f32,
 }
+
+/// Decayed per-class votes of one voxel (same decay clock as the voxel).
+type ClassVotes = [f32; NUM_CLASSES];
 
 impl Voxel {
     /// Decay factor from the voxel's time to `t`.
@@ -111,7 +113,6 @@ impl Default for VoxelVec {
                 labelled: 0.0,
                 hard: 0.0,
                 soft: 0.0,
-                veg: 0.0,
             }; INLINE_VOXELS],
             spill: Vec::new(),
         }
@@ -176,11 +177,12 @@ impl VoxelVec {
     }
 }
 
-/// One map column: its world cell key and its voxels sorted by height.
+/// One map column: its world cell key, its voxels sorted by height and their class votes.
 #[derive(Debug, Clone, Default)]
 struct Column {
     key: Option<(i32, i32)>,
     voxels: VoxelVec,
+    classes: Vec<ClassVotes>,
 }
 
 /// A point ready for integration: world voxel indices, height above the voxel floor and label.
@@ -202,6 +204,8 @@ pub(crate) struct ExtractParams {
     pub(crate) obstacle_height_m: f32,
     pub(crate) unlabelled_hard: f32,
     pub(crate) reliability_points: f32,
+    /// Bit `c` set: class `c` is vegetation that hides the ground.
+    pub(crate) vegetation_mask: u32,
 }
 
 /// What the extraction gives per output cell (row-major, NaN = unknown for elevation).
@@ -233,8 +237,6 @@ pub struct VoxelMap {
     half_life_s: f32,
     hard: [f32; NUM_CLASSES],
     soft: [f32; NUM_CLASSES],
-    /// 1 for the classes that are vegetation hiding the ground, else 0.
-    veg: [f32; NUM_CLASSES],
     /// The extraction's parameters, when known: the integration then refreshes the surface cache
     /// of the columns it writes while they are in cache (see [`VoxelMap::set_extract_params`]).
     eager: Option<ExtractParams>,
@@ -242,23 +244,13 @@ pub struct VoxelMap {
 
 impl VoxelMap {
     /// A map of `side x side` columns of `resolution` metres whose evidence halves every
-    /// `half_life_s` seconds; bit `c` of `vegetation_mask` set: class `c` is vegetation that
-    /// hides the ground.
-    pub(crate) fn new(
-        resolution: f64,
-        side: usize,
-        half_life_s: f64,
-        vegetation_mask: u32,
-    ) -> Self {
+    /// `half_life_s` seconds.
+    pub(crate) fn new(resolution: f64, side: usize, half_life_s: f64) -> Self {
         let mut hard = [0.0; NUM_CLASSES];
         let mut soft = [0.0; NUM_CLASSES];
-        let mut veg = [0.0; NUM_CLASSES];
         for label in 0..NUM_CLASSES {
             if let Some(c) = SemanticClass::from_label(label as u8) {
                 (hard[label], soft[label]) = class_obstacle_probabilities(c);
-            }
-            if vegetation_mask & (1 << label) != 0 {
-                veg[label] = 1.0;
             }
         }
         Self {
@@ -271,7 +263,6 @@ impl VoxelMap {
             half_life_s: half_life_s.max(1e-3) as f32,
             hard,
             soft,
-            veg,
             eager: None,
         }
     }
@@ -302,7 +293,9 @@ impl VoxelMap {
             + self
                 .columns
                 .iter()
-                .map(|c| c.voxels.heap_bytes())
+                .map(|c| {
+                    c.voxels.heap_bytes() + c.classes.capacity() * std::mem::size_of::<ClassVotes>()
+                })
                 .sum::<usize>()
     }
 
@@ -336,7 +329,7 @@ impl VoxelMap {
             fill[r] += 1;
         }
         let half_life = self.half_life_s;
-        let (hard_c, soft_c, veg_c) = (&self.hard, &self.soft, &self.veg);
+        let (hard_c, soft_c) = (&self.hard, &self.soft);
         let eager = self.eager;
         let res = self.resolution as f32;
         self.columns
@@ -355,6 +348,7 @@ impl VoxelMap {
                     if col.key != Some((p.ix, p.iy)) {
                         col.key = Some((p.ix, p.iy));
                         col.voxels.clear();
+                        col.classes.clear();
                     }
                     let i = col.voxels.as_slice().partition_point(|v| v.iz < p.iz);
                     if i == col.voxels.len() || col.voxels.as_slice()[i].iz != p.iz {
@@ -368,11 +362,12 @@ impl VoxelMap {
                                 labelled: 0.0,
                                 hard: 0.0,
                                 soft: 0.0,
-                                veg: 0.0,
                             },
                         );
+                        col.classes.insert(i, [0.0; NUM_CLASSES]);
                     }
                     let v = &mut col.voxels.as_mut_slice()[i];
+                    let votes = &mut col.classes[i];
                     let f = v.decay(t, half_life);
                     if f < 1.0 {
                         v.w *= f;
@@ -380,17 +375,17 @@ impl VoxelMap {
                         v.labelled *= f;
                         v.hard *= f;
                         v.soft *= f;
-                        v.veg *= f;
+                        votes.iter_mut().for_each(|c| *c *= f);
                     }
                     v.t = v.t.max(t);
                     v.w += 1.0;
                     v.sum_dz += p.dz;
                     let k = p.label as usize;
                     if k < NUM_CLASSES {
+                        votes[k] += 1.0;
                         v.labelled += 1.0;
                         v.hard += hard_c[k];
                         v.soft += soft_c[k];
-                        v.veg += veg_c[k];
                     }
                 }
                 if let Some(ep) = &eager {
@@ -436,6 +431,7 @@ impl VoxelMap {
                         cached.state = CacheState::Stale;
                         col.key = None;
                         col.voxels = VoxelVec::default();
+                        col.classes = Vec::new();
                         return;
                     }
                     let mut kept = 0;
@@ -443,6 +439,7 @@ impl VoxelMap {
                         let v = col.voxels.as_slice()[i];
                         if v.w * v.decay(t, half_life) >= min_weight {
                             col.voxels.as_mut_slice()[kept] = v;
+                            col.classes[kept] = col.classes[i];
                             kept += 1;
                         }
                     }
@@ -450,6 +447,7 @@ impl VoxelMap {
                         cached.state = CacheState::Stale;
                     }
                     col.voxels.truncate(kept);
+                    col.classes.truncate(kept);
                 }
             });
     }
@@ -664,7 +662,12 @@ impl SurfaceCache {
         };
         (e.hard, e.soft) = semantics(v0, 0.0);
         if v0.labelled > 0.0 {
-            e.veg = (v0.veg / v0.labelled).min(1.0);
+            let votes = &col.classes[i];
+            let veg: f32 = (0..NUM_CLASSES)
+                .filter(|&k| p.vegetation_mask & (1 << k) != 0)
+                .map(|k| votes[k])
+                .sum();
+            e.veg = (veg / v0.labelled).min(1.0);
         }
         e.state = CacheState::Surface;
         e.lowest = i as u32;
@@ -830,8 +833,6 @@ fn min_filter(data: &[f32], rows: usize, cols: usize, radius: usize) -> Vec<f32>
 mod tests {
     use super::*;
 
-    const TALL_GRASS: u32 = 1 << SemanticClass::TallGrass as u32;
-
     fn params() -> ExtractParams {
         ExtractParams {
             occupied_weight: 0.5,
@@ -840,6 +841,7 @@ mod tests {
             obstacle_height_m: 0.4,
             unlabelled_hard: 1.0,
             reliability_points: 3.0,
+            vegetation_mask: 1 << SemanticClass::TallGrass as u32,
         }
     }
 
@@ -865,10 +867,10 @@ mod tests {
         };
         let side = 12;
         // A short half-life, so lowest voxels decay below the occupancy weight between maps.
-        let mut m = VoxelMap::new(0.2, side, 0.3, TALL_GRASS);
+        let mut m = VoxelMap::new(0.2, side, 0.3);
         let p = params();
         // The same map with the cache refreshed at integration time: the same maps to the bit.
-        let mut eager = VoxelMap::new(0.2, side, 0.3, TALL_GRASS);
+        let mut eager = VoxelMap::new(0.2, side, 0.3);
         eager.set_extract_params(p);
         let (mut checked, mut merged) = (0, 0);
         for step in 0..60 {
@@ -950,7 +952,6 @@ mod tests {
             labelled: 0.0,
             hard: 0.0,
             soft: 0.0,
-            veg: 0.0,
         };
         let mut vv = VoxelVec::default();
         for iz in [5, 1, 3, 9, 7, 2] {
@@ -1039,7 +1040,7 @@ mod tests {
 
     #[test]
     fn elevation_is_the_mean_height_of_the_lowest_voxel_and_canopy_is_ignored() {
-        let mut m = VoxelMap::new(0.2, 16, 5.0, TALL_GRASS);
+        let mut m = VoxelMap::new(0.2, 16, 5.0);
         let mut pts = Vec::new();
         for c in 0..4 {
             pts.push(pt(c, 0, 0.03, UNLABELLED));
@@ -1076,7 +1077,7 @@ mod tests {
 
     #[test]
     fn evidence_decays_and_old_columns_are_recycled() {
-        let mut m = VoxelMap::new(0.2, 8, 1.0, TALL_GRASS);
+        let mut m = VoxelMap::new(0.2, 8, 1.0);
         m.integrate(&[pt(0, 0, 0.1, UNLABELLED)], 0.0);
         // After one half-life the single hit weighs 0.5: still occupied at threshold 0.5.
         let out = m.extract(0, 0, 1, 1, 1.0, &params());
