@@ -547,6 +547,17 @@ impl RecordingWriter {
         Ok(id)
     }
 
+    /// Closes the open chunk and hands everything written so far to the operating system, so a
+    /// process killed after this loses none of it ([`RecordingReader::recover`] salvages it);
+    /// not an fsync: a power cut can still lose it. A spooler calls this periodically to bound
+    /// what a crash can cost.
+    pub fn flush_chunk(&mut self) -> Result<(), RecordingError> {
+        let temp_path = &self.temp_path;
+        let mcap = self.mcap.as_mut().ok_or_else(|| closed_error(temp_path))?;
+        mcap.flush()
+            .map_err(|e| RecordingError::mcap("flush a chunk of", temp_path, e))
+    }
+
     /// Writes summary and footer, flushes and fsyncs, renames the file to its final name and
     /// fsyncs the directory. On error the temporary file stays for inspection or recovery.
     pub fn finish(mut self) -> Result<RecordingSummary, RecordingError> {
