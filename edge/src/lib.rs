@@ -2,4 +2,6 @@
 //! RoadRunner production model on the vehicle's sensor data, publishes the maps over Zenoh and
 //! spools what the hub needs into crash-safe MCAP segments.
 
+pub mod config;
+pub mod keys;
 pub mod spool;

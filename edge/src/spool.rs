@@ -142,12 +142,7 @@ impl SpoolConfig {
     }
 
     fn validate(&self) -> Result<(), SpoolError> {
-        let id_ok = |s: &str| {
-            !s.is_empty()
-                && s.len() <= 64
-                && s.chars()
-                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-        };
+        let id_ok = crate::keys::valid_id;
         if !id_ok(&self.vehicle_id) {
             return Err(SpoolError::Config(format!(
                 "vehicle id `{}` must be 1-64 characters of [A-Za-z0-9_-]",

@@ -1,0 +1,397 @@
+//! The agent's configuration file (TOML; every field is documented in `deploy/edge.toml`).
+//!
+//! Unknown fields are errors, so a misspelt setting is reported instead of silently ignored.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use crate::spool::SpoolConfig;
+
+/// Errors reading the configuration.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file cannot be read.
+    #[error("cannot read the edge configuration `{path}`: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML for this schema.
+    #[error("edge configuration `{path}`: {message}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// The parser's message, with line and column.
+        message: String,
+    },
+    /// A value is out of range.
+    #[error("edge configuration `{path}`: {field}: {message}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// The field, dotted.
+        field: &'static str,
+        /// What is wrong and what would be accepted.
+        message: String,
+    },
+}
+
+/// The whole file.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EdgeConfig {
+    /// Who this vehicle is.
+    pub vehicle: VehicleSection,
+    /// How to reach the fleet's Zenoh network.
+    #[serde(default)]
+    pub zenoh: ZenohSection,
+    /// Where the sensor data comes from.
+    #[serde(default)]
+    pub sensors: SensorsSection,
+    /// The spool.
+    pub spool: SpoolSection,
+    /// The model slots.
+    pub model: ModelSection,
+    /// What is published.
+    #[serde(default)]
+    pub publish: PublishSection,
+}
+
+/// `[vehicle]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VehicleSection {
+    /// Vehicle id: 1-64 characters of `[A-Za-z0-9_-]`; part of every key.
+    pub id: String,
+    /// Rollout group (e.g. `canary`).
+    #[serde(default = "default_group")]
+    pub group: String,
+}
+
+fn default_group() -> String {
+    "default".into()
+}
+
+/// Zenoh session mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ZenohMode {
+    /// Connects to routers or peers and accepts peers.
+    #[default]
+    Peer,
+    /// Connects to a router only.
+    Client,
+}
+
+/// `[zenoh]`.
+#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct ZenohSection {
+    /// Session mode.
+    #[serde(default)]
+    pub mode: ZenohMode,
+    /// Endpoints to connect to, e.g. `tcp/127.0.0.1:7447`.
+    #[serde(default)]
+    pub connect: Vec<String>,
+    /// Endpoints to listen on (peer mode).
+    #[serde(default)]
+    pub listen: Vec<String>,
+    /// Multicast scouting (off by default: a fleet names its routers).
+    #[serde(default)]
+    pub multicast_scouting: bool,
+    /// A full Zenoh JSON5 configuration (TLS, authentication, access control) that replaces the
+    /// fields above.
+    #[serde(default)]
+    pub config_file: Option<PathBuf>,
+}
+
+/// Where sensor messages come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum SensorSource {
+    /// Subscribed over Zenoh under `fleet/<vehicle>/sensors/**`.
+    #[default]
+    Zenoh,
+    /// Read from the recording given by `rr-edge run --replay`.
+    Replay,
+}
+
+/// `[sensors]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorsSection {
+    /// Where sensor messages come from.
+    #[serde(default)]
+    pub source: SensorSource,
+    /// Largest accepted sensor message, bytes (a bigger one is rejected and counted).
+    #[serde(default = "default_max_message")]
+    pub max_message_bytes: u64,
+    /// Topics not spooled, by prefix (e.g. the simulator's `/truth/`).
+    #[serde(default)]
+    pub spool_exclude_prefixes: Vec<String>,
+}
+
+fn default_max_message() -> u64 {
+    64 << 20
+}
+
+impl Default for SensorsSection {
+    fn default() -> Self {
+        Self {
+            source: SensorSource::default(),
+            max_message_bytes: default_max_message(),
+            spool_exclude_prefixes: Vec::new(),
+        }
+    }
+}
+
+/// `[spool]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SpoolSection {
+    /// The spool directory.
+    pub dir: PathBuf,
+    /// Most disk the spool may use, GiB.
+    #[serde(default = "default_quota")]
+    pub quota_gib: f64,
+    /// Segment size limit (uncompressed messages), MiB.
+    #[serde(default = "default_segment_mib")]
+    pub segment_mib: f64,
+    /// Segment duration limit, seconds of log time.
+    #[serde(default = "default_segment_s")]
+    pub segment_seconds: f64,
+    /// The open chunk reaches the OS at least this often: what a crash can cost, seconds.
+    #[serde(default = "default_flush_s")]
+    pub flush_seconds: f64,
+    /// Tags copied into every segment manifest (e.g. `ecoregion=oak_savanna`).
+    #[serde(default)]
+    pub tags: Vec<String>,
+}
+
+fn default_quota() -> f64 {
+    20.0
+}
+fn default_segment_mib() -> f64 {
+    256.0
+}
+fn default_segment_s() -> f64 {
+    60.0
+}
+fn default_flush_s() -> f64 {
+    1.0
+}
+
+/// `[model]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSection {
+    /// Directory of the A/B model slots.
+    pub slot_dir: PathBuf,
+    /// `cpu` or `cuda`.
+    #[serde(default = "default_device")]
+    pub device: String,
+}
+
+fn default_device() -> String {
+    "cpu".into()
+}
+
+/// `[publish]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PublishSection {
+    /// Maps in the compact encoding (`roadrunner.v1.MapSet`, traversability as u8, elevation
+    /// as centimetres in i16) under `.../map`.
+    #[serde(default = "yes")]
+    pub compact: bool,
+    /// Maps as `foxglove.Grid` (float32 layers, for Foxglove) under `.../grid`.
+    #[serde(default = "yes")]
+    pub foxglove: bool,
+    /// Status messages per second.
+    #[serde(default = "default_status_hz")]
+    pub status_hz: f64,
+}
+
+impl Default for PublishSection {
+    fn default() -> Self {
+        Self {
+            compact: true,
+            foxglove: true,
+            status_hz: default_status_hz(),
+        }
+    }
+}
+
+fn yes() -> bool {
+    true
+}
+fn default_status_hz() -> f64 {
+    1.0
+}
+
+impl EdgeConfig {
+    /// Reads and checks the file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and checks `text`; `path` names it in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let config: Self = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        config.check(path)?;
+        Ok(config)
+    }
+
+    fn check(&self, path: &Path) -> Result<(), ConfigError> {
+        let invalid = |field: &'static str, message: String| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            field,
+            message,
+        };
+        if !crate::keys::valid_id(&self.vehicle.id) {
+            return Err(invalid(
+                "vehicle.id",
+                format!(
+                    "`{}` must be 1-64 characters of [A-Za-z0-9_-] (it is part of every key)",
+                    self.vehicle.id
+                ),
+            ));
+        }
+        if !crate::keys::valid_id(&self.vehicle.group) {
+            return Err(invalid(
+                "vehicle.group",
+                format!(
+                    "`{}` must be 1-64 characters of [A-Za-z0-9_-]",
+                    self.vehicle.group
+                ),
+            ));
+        }
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        for (field, v) in [
+            ("spool.quota_gib", self.spool.quota_gib),
+            ("spool.segment_mib", self.spool.segment_mib),
+            ("spool.segment_seconds", self.spool.segment_seconds),
+            ("spool.flush_seconds", self.spool.flush_seconds),
+            ("publish.status_hz", self.publish.status_hz),
+        ] {
+            if !positive(v) {
+                return Err(invalid(field, format!("{v} must be a number above 0")));
+            }
+        }
+        if self.spool.quota_gib * 1024.0 < self.spool.segment_mib {
+            return Err(invalid(
+                "spool.quota_gib",
+                format!(
+                    "{} GiB cannot hold one {} MiB segment",
+                    self.spool.quota_gib, self.spool.segment_mib
+                ),
+            ));
+        }
+        if !matches!(self.model.device.as_str(), "cpu" | "cuda") {
+            return Err(invalid(
+                "model.device",
+                format!("`{}`: use `cpu` or `cuda`", self.model.device),
+            ));
+        }
+        if self.sensors.max_message_bytes == 0 {
+            return Err(invalid(
+                "sensors.max_message_bytes",
+                "must be above 0".into(),
+            ));
+        }
+        for e in self.zenoh.connect.iter().chain(&self.zenoh.listen) {
+            if !e.contains('/') {
+                return Err(invalid(
+                    "zenoh.connect / zenoh.listen",
+                    format!("`{e}` is not a Zenoh endpoint (like `tcp/127.0.0.1:7447`)"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The spool settings for a drive.
+    pub fn spool_config(&self, drive_id: &str) -> SpoolConfig {
+        let s = &self.spool;
+        SpoolConfig {
+            max_segment_bytes: (s.segment_mib * 1_048_576.0) as u64,
+            max_segment_duration_ns: (s.segment_seconds * 1e9) as u64,
+            quota_bytes: (s.quota_gib * 1_073_741_824.0) as u64,
+            flush_interval_ns: (s.flush_seconds * 1e9) as u64,
+            tags: s.tags.clone(),
+            ..SpoolConfig::new(&s.dir, &self.vehicle.id, drive_id)
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = r#"
+[vehicle]
+id = "veh-1"
+[spool]
+dir = "/tmp/spool"
+[model]
+slot_dir = "/tmp/models"
+"#;
+
+    #[test]
+    fn the_deployed_example_parses_and_defaults_fill_the_rest() {
+        let deployed = include_str!("../../deploy/edge.toml");
+        let c = EdgeConfig::parse(deployed, Path::new("deploy/edge.toml")).unwrap();
+        assert_eq!(c.vehicle.id, "veh-1");
+        let m = EdgeConfig::parse(MINIMAL, Path::new("m.toml")).unwrap();
+        assert_eq!(m.vehicle.group, "default");
+        assert_eq!(m.zenoh.mode, ZenohMode::Peer);
+        assert_eq!(m.sensors.source, SensorSource::Zenoh);
+        assert!(m.publish.compact && m.publish.foxglove);
+        let spool = m.spool_config("d1");
+        assert_eq!(spool.quota_bytes, 20 << 30);
+        assert_eq!(spool.max_segment_bytes, 256 << 20);
+        assert_eq!(spool.flush_interval_ns, 1_000_000_000);
+    }
+
+    #[test]
+    fn mistakes_are_named_with_their_place() {
+        let typo = MINIMAL.replace("slot_dir", "slot_dri");
+        let e = EdgeConfig::parse(&typo, Path::new("e.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("e.toml") && e.contains("slot_dri"), "{e}");
+        let bad_id = MINIMAL.replace("veh-1", "veh/1");
+        let e = EdgeConfig::parse(&bad_id, Path::new("e.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("vehicle.id") && e.contains("veh/1"), "{e}");
+        let small = MINIMAL.replace(
+            "dir = \"/tmp/spool\"",
+            "dir = \"/tmp/spool\"\nquota_gib = 0.1",
+        );
+        let e = EdgeConfig::parse(&small, Path::new("e.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("spool.quota_gib"), "{e}");
+        let endpoint = format!("{MINIMAL}[zenoh]\nconnect = [\"localhost\"]\n");
+        let e = EdgeConfig::parse(&endpoint, Path::new("e.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not a Zenoh endpoint"), "{e}");
+        let e = EdgeConfig::load(Path::new("/nonexistent/edge.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("/nonexistent/edge.toml"), "{e}");
+    }
+}
