@@ -2,6 +2,8 @@
 //! RoadRunner production model on the vehicle's sensor data, publishes the maps over Zenoh and
 //! spools what the hub needs into crash-safe MCAP segments.
 
+pub mod agent;
 pub mod config;
 pub mod keys;
 pub mod spool;
+pub mod transport;

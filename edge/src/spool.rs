@@ -55,6 +55,8 @@ pub const RECOVERED_TAG: &str = "recovered";
 const SEGMENT_EXT: &str = "mcap";
 const MANIFEST_SUFFIX: &str = ".manifest.pb";
 const STATE_FILE: &str = "state.json";
+/// Most latched messages kept (a drive has a handful of static transforms).
+const MAX_LATCHED: usize = 256;
 
 /// Errors of the spool.
 #[derive(Debug, thiserror::Error)]
@@ -83,6 +85,9 @@ pub enum SpoolError {
     /// The configuration cannot work.
     #[error("spool: invalid configuration: {0}")]
     Config(String),
+    /// Another process has the spool open.
+    #[error("spool: `{0}` is in use by another process (an rr-edge still running?); stop it first")]
+    Locked(PathBuf),
     /// A segment id that the spool does not hold.
     #[error("spool: no finalised segment `{0}`")]
     UnknownSegment(String),
@@ -121,6 +126,9 @@ pub struct SpoolConfig {
     pub compression_level: u32,
     /// Tags copied into every manifest, e.g. `ecoregion=oak_savanna`.
     pub tags: Vec<String>,
+    /// Topics published once per drive (static transforms): every message seen on them is
+    /// written again at the start of each later segment, so a segment is usable on its own.
+    pub latched_topics: Vec<String>,
 }
 
 impl SpoolConfig {
@@ -138,6 +146,7 @@ impl SpoolConfig {
             flush_interval_ns: 1_000_000_000,
             compression_level: 1,
             tags: Vec::new(),
+            latched_topics: vec!["/tf_static".to_string()],
         }
     }
 
@@ -295,7 +304,11 @@ pub struct Spooler {
     last_odometry_m: Option<f64>,
     /// Log time at which the open gap was last saved.
     last_gap_save_ns: u64,
+    /// Messages of the latched topics so far: (topic, schema, data).
+    latched: Vec<(String, String, Vec<u8>)>,
     stats: SpoolStats,
+    /// Held while the spool is open: repair must never touch a live writer's files.
+    _lock: SpoolLock,
 }
 
 impl std::fmt::Debug for Spooler {
@@ -317,6 +330,7 @@ impl Spooler {
         for d in [&config.dir, &segments_dir, &acked_dir] {
             fs::create_dir_all(d).map_err(|e| SpoolError::io("create directory", d, e))?;
         }
+        let lock = SpoolLock::acquire(&config.dir)?;
         let state = load_state(&config.dir.join(STATE_FILE))?;
         let mut spool = Self {
             config,
@@ -327,7 +341,9 @@ impl Spooler {
             open: None,
             last_odometry_m: None,
             last_gap_save_ns: 0,
+            latched: Vec::new(),
             stats: SpoolStats::default(),
+            _lock: lock,
         };
         let mut report = OpenReport::default();
         if let Some(mut gap) = spool.state.open_gap.take() {
@@ -432,8 +448,19 @@ impl Spooler {
                 return Ok(WriteOutcome::Dropped);
             }
         }
+        let is_latched_copy = self.config.latched_topics.iter().any(|t| t == topic)
+            && self
+                .latched
+                .iter()
+                .any(|(t, _, d)| t == topic && d.as_slice() == data);
         if self.open.is_none() {
             self.start_segment(log_time_ns)?;
+            self.write_latched(log_time_ns)?;
+            if is_latched_copy {
+                // write_latched has just written this very message.
+                self.stats.messages_written += 1;
+                return Ok(WriteOutcome::Written);
+            }
         }
         if let Some(gap) = self.state.open_gap.take() {
             self.state.pending_gaps.push(gap);
@@ -446,6 +473,13 @@ impl Spooler {
         };
         open.writer
             .write_raw(topic, schema_name, log_time_ns, log_time_ns, data)?;
+        if !is_latched_copy
+            && self.latched.len() < MAX_LATCHED
+            && self.config.latched_topics.iter().any(|t| t == topic)
+        {
+            self.latched
+                .push((topic.to_string(), schema_name.to_string(), data.to_vec()));
+        }
         let s = &mut open.stats;
         s.start_ns = Some(s.start_ns.map_or(log_time_ns, |t| t.min(log_time_ns)));
         s.end_ns = s.end_ns.max(log_time_ns);
@@ -470,6 +504,21 @@ impl Spooler {
         self.stats.messages_written += 1;
         self.stats.used_bytes += data.len() as u64;
         Ok(WriteOutcome::Written)
+    }
+
+    /// Records messages lost before they reached the spool (e.g. the agent's spool queue was
+    /// full) as a closed gap; it goes into the next finalised segment like any other.
+    pub fn record_gap(&mut self, start_ns: u64, end_ns: u64, dropped: u64, reason: &str) {
+        self.stats.messages_dropped += dropped;
+        self.state.pending_gaps.push(GapRecord {
+            start_ns,
+            end_ns,
+            reason: reason.to_string(),
+            dropped_messages: dropped,
+        });
+        if let Err(e) = self.save_state() {
+            tracing::warn!("spool: gap kept in memory only: {e}");
+        }
     }
 
     fn note_drop(&mut self, log_time_ns: u64, reason: &str) {
@@ -531,6 +580,20 @@ impl Spooler {
         // survive a crash: they stay in the state file too until the segment is finalised.
         let carried = open_gaps(open);
         self.save_state_with(&carried)
+    }
+
+    /// Repeats the latched messages at the head of a new segment, stamped with its first
+    /// message's time so that the segment's time range stays its own.
+    fn write_latched(&mut self, log_time_ns: u64) -> Result<(), SpoolError> {
+        let Some(open) = self.open.as_mut() else {
+            return Ok(());
+        };
+        for (topic, schema, data) in &self.latched {
+            open.writer
+                .write_raw(topic, schema, log_time_ns, log_time_ns, data)?;
+            open.stats.message_bytes += data.len() as u64;
+        }
+        Ok(())
     }
 
     fn start_segment(&mut self, log_time_ns: u64) -> Result<(), SpoolError> {
@@ -901,6 +964,54 @@ impl Spooler {
     }
 }
 
+/// `<dir>/lock`, holding the owner's pid. A lock whose process is gone (a `kill -9`) is stale
+/// and taken over; `create_new` makes the take-over race-free.
+#[derive(Debug)]
+struct SpoolLock {
+    path: PathBuf,
+}
+
+impl SpoolLock {
+    fn acquire(dir: &Path) -> Result<Self, SpoolError> {
+        let path = dir.join("lock");
+        let me = std::process::id();
+        for _ in 0..2 {
+            match OpenOptions::new().write(true).create_new(true).open(&path) {
+                Ok(mut f) => {
+                    f.write_all(me.to_string().as_bytes())
+                        .and_then(|()| f.sync_all())
+                        .map_err(|e| SpoolError::io("write", &path, e))?;
+                    return Ok(Self { path });
+                }
+                Err(e) if e.kind() == io::ErrorKind::AlreadyExists => {
+                    let owner = fs::read_to_string(&path)
+                        .ok()
+                        .and_then(|s| s.trim().parse::<u32>().ok());
+                    let alive = owner.is_some_and(|pid| {
+                        pid == me || Path::new(&format!("/proc/{pid}")).exists()
+                    });
+                    if alive {
+                        return Err(SpoolError::Locked(dir.to_path_buf()));
+                    }
+                    tracing::warn!(
+                        owner = ?owner,
+                        "spool: taking over the lock of a process that is gone"
+                    );
+                    remove_if_exists(&path)?;
+                }
+                Err(e) => return Err(SpoolError::io("create", &path, e)),
+            }
+        }
+        Err(SpoolError::Locked(dir.to_path_buf()))
+    }
+}
+
+impl Drop for SpoolLock {
+    fn drop(&mut self) {
+        let _ = fs::remove_file(&self.path);
+    }
+}
+
 fn open_gaps(open: &OpenSegment) -> Vec<GapRecord> {
     open.stats.gaps.clone()
 }
@@ -1093,6 +1204,16 @@ mod tests {
         }
     }
 
+    impl Spooler {
+        /// What `kill -9` leaves: the open writer's buffered bytes are lost (no destructor
+        /// runs), the lock goes with the process.
+        fn crash(mut self) {
+            if let Some(open) = self.open.take() {
+                std::mem::forget(open);
+            }
+        }
+    }
+
     fn config(dir: &Path) -> SpoolConfig {
         SpoolConfig {
             max_segment_bytes: 100_000,
@@ -1117,6 +1238,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let (mut spool, report) = Spooler::open(config(dir.path())).unwrap();
         assert_eq!(report, OpenReport::default());
+        let tf = rr_proto::foxglove::FrameTransform {
+            parent_frame_id: "base".into(),
+            child_frame_id: "lidar".into(),
+            ..Default::default()
+        };
+        spool.write("/tf_static", T0, &tf).unwrap();
         // 10 messages of 10 kB per segment by size; 100 ms apart.
         for i in 0..35u64 {
             let t = T0 + i * 100 * MS;
@@ -1146,6 +1273,14 @@ mod tests {
             distance += m.distance_m;
             let start = rr_proto::timestamp_to_nanos(m.start_time.as_ref().unwrap()).unwrap();
             assert_eq!(start, msgs[0].log_time_ns);
+            // Every segment starts with the static transform, at its own start time.
+            assert_eq!(&*msgs[0].topic, "/tf_static");
+            let t = msgs[0]
+                .decode::<rr_proto::foxglove::FrameTransform>()
+                .unwrap();
+            assert_eq!(t, tf);
+            let tf_count = msgs.iter().filter(|m| &*m.topic == "/tf_static").count();
+            assert_eq!(tf_count, 1, "segment {k}");
         }
         assert_eq!(images, 35);
         // Consecutive segments share the odometry stretch between them: nothing is lost.
@@ -1275,7 +1410,7 @@ mod tests {
                 .unwrap();
         }
         // kill -9: no destructor runs, buffered bytes are lost.
-        std::mem::forget(spool);
+        spool.crash();
         let (spool, report) = Spooler::open(cfg.clone()).unwrap();
         assert_eq!(report.recovered.len(), 1, "{report:?}");
         let (id, kept, _) = &report.recovered[0];
@@ -1417,7 +1552,7 @@ mod tests {
             .segments()
             .map(|s| s.manifest.segment_id.clone())
             .collect();
-        std::mem::forget(spool);
+        spool.crash();
         let (mut spool, report) = Spooler::open(cfg).unwrap();
         assert_eq!(report.pending_gaps, 1);
         spool.ack(&ids[0]).unwrap();
@@ -1451,6 +1586,10 @@ mod tests {
                 .to_string()
                 .contains("quota")
         );
+        let (held, _) = Spooler::open(config(dir.path())).unwrap();
+        let e = Spooler::open(config(dir.path())).unwrap_err().to_string();
+        assert!(e.contains("in use by another process"), "{e}");
+        drop(held);
         fs::write(dir.path().join(STATE_FILE), b"{oops").unwrap();
         let err = Spooler::open(config(dir.path())).unwrap_err();
         assert!(err.to_string().contains("state.json"), "{err}");

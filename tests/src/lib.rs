@@ -1,1 +1,54 @@
-//! Multi-process end-to-end tests live in `tests/`; this library is empty on purpose.
+//! Multi-process end-to-end tests live in `tests/`; this library holds what they share.
+
+use std::path::{Path, PathBuf};
+
+/// The workspace's `.venv/bin/python` (made by `make test` / `make setup`).
+pub fn venv_python() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python")
+}
+
+/// A binary of another workspace crate, built by the same `cargo test --workspace` run (cargo
+/// builds a package's binaries for its integration tests and puts them next to this test's
+/// `deps/` folder). Fails with what to run when it is not there.
+pub fn workspace_binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap_or_default();
+    // target/<profile>/deps/<test> -> target/<profile>/<name>
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    let bin = dir.join(name);
+    assert!(
+        bin.is_file(),
+        "{} does not exist: run `cargo test --workspace` (or `make test`), which builds it",
+        bin.display()
+    );
+    bin
+}
+
+/// A TCP port on 127.0.0.1 that was free a moment ago.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .unwrap_or(0)
+}
+
+/// Records a short simulated drive (the `cpu` preset with 64 x 48 camera images, which keeps it
+/// to seconds) in oak savanna world `seed`.
+pub fn record_small_drive(path: &Path, seed: u64, seconds: f64) -> Result<(), String> {
+    let mut config = sim::record::SimConfig::preset("cpu").map_err(|e| e.to_string())?;
+    for o in ["camera.width=64", "camera.height=48"] {
+        config.apply_override(o).map_err(|e| e.to_string())?;
+    }
+    sim::record::Drive {
+        world: sim::world::WorldId::new(sim::world::Ecoregion::OakSavanna, seed),
+        route: sim::world::RouteKind::Trail,
+        duration_s: seconds,
+        config,
+    }
+    .record(path, |_| {})
+    .map(|_| ())
+    .map_err(|e| e.to_string())
+}

@@ -1,0 +1,685 @@
+//! The agent's run loop: sensor input (a replayed recording or Zenoh subscriptions), validation
+//! with counted rejections, the perception thread (X-Racer), the spool thread and the publishers.
+//!
+//! Threads and why: the input never waits on the disk (the spool has its own thread and queue)
+//! nor on the network (publishers drop on congestion); perception has its own thread so a slow
+//! map update delays neither input nor spooling. A replay applies backpressure (it waits for
+//! the slowest consumer, so nothing is dropped); live input never blocks Zenoh's threads and
+//! counts what it has to drop.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use gridmap::recording::{RecordedMessage, RecordingReader};
+use prost::{Message, Name};
+use rr_proto::foxglove;
+use rr_proto::roadrunner::v1 as pb;
+use xracer::{XRacer, XRacerConfig};
+use zenoh::Wait;
+
+use crate::config::EdgeConfig;
+use crate::spool::{OpenReport, SpoolError, SpoolStats, Spooler};
+use crate::transport::{MapPublishers, Transport, TransportError};
+
+/// Topic under which the agent spools X-Racer's maps (as `rr-xracer run` records them).
+pub const XRACER_MAP_TOPIC: &str = xracer::recording::MAP_TOPIC;
+
+/// Layers of the compact maps on `.../map`.
+pub const COMPACT_LAYERS: [&str; 2] = ["elevation", "traversability"];
+
+/// Errors that stop the agent (everything else is counted and reported while it keeps running).
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    /// The spool cannot be opened.
+    #[error(transparent)]
+    Spool(#[from] SpoolError),
+    /// The transport cannot be opened.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// The replayed recording cannot be read.
+    #[error("cannot replay `{path}`: {message}")]
+    Replay {
+        /// The recording.
+        path: PathBuf,
+        /// Why.
+        message: String,
+    },
+    /// X-Racer refused its configuration.
+    #[error("X-Racer: {0}")]
+    XRacer(String),
+    /// A thread of the agent died.
+    #[error("the agent's {0} thread panicked")]
+    Thread(&'static str),
+}
+
+/// How fast a replay runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ReplaySpeed {
+    /// As fast as the agent can take it.
+    Max,
+    /// This many times real time (1.0: real time).
+    Factor(f64),
+}
+
+impl std::str::FromStr for ReplaySpeed {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "max" => Ok(Self::Max),
+            "realtime" => Ok(Self::Factor(1.0)),
+            other => match other.parse::<f64>() {
+                Ok(f) if f.is_finite() && f > 0.0 => Ok(Self::Factor(f)),
+                _ => Err(format!(
+                    "`{other}`: use `max`, `realtime` or a factor above 0 such as 2.0"
+                )),
+            },
+        }
+    }
+}
+
+/// Where sensor data comes from for one run.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Input {
+    /// A recording, replayed.
+    Replay {
+        /// The recording.
+        path: PathBuf,
+        /// How fast.
+        speed: ReplaySpeed,
+    },
+    /// The vehicle's sensor topics over Zenoh, until the agent is stopped.
+    Zenoh,
+}
+
+/// Why messages were rejected or dropped, by reason; shared by the threads.
+#[derive(Debug, Default)]
+pub struct Counters {
+    /// Messages received.
+    pub received: AtomicU64,
+    /// Rejections and drops by reason.
+    reasons: Mutex<BTreeMap<String, u64>>,
+    /// X-Racer maps published.
+    pub maps_published: AtomicU64,
+    /// Publications that failed (network).
+    pub publish_errors: AtomicU64,
+}
+
+impl Counters {
+    /// Counts one rejection or drop under `reason`; the first of each reason is logged.
+    pub fn reject(&self, reason: &str, detail: &str) {
+        let mut r = self
+            .reasons
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let n = r.entry(reason.to_string()).or_insert(0);
+        *n += 1;
+        if *n == 1 || n.is_power_of_two() {
+            tracing::warn!(reason, count = *n, "rejected: {detail}");
+        }
+    }
+
+    /// The counts by reason.
+    pub fn reasons(&self) -> BTreeMap<String, u64> {
+        self.reasons
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone()
+    }
+}
+
+/// What a run did, printed by `rr-edge run` at the end.
+#[derive(Debug, Clone, Default)]
+pub struct RunReport {
+    /// What opening the spool found and repaired.
+    pub spool_open: OpenReport,
+    /// Messages received.
+    pub received: u64,
+    /// Rejections and drops by reason.
+    pub rejected: BTreeMap<String, u64>,
+    /// X-Racer maps made.
+    pub xracer_maps: u64,
+    /// Maps published.
+    pub maps_published: u64,
+    /// Failed publications.
+    pub publish_errors: u64,
+    /// The spool's counters at the end.
+    pub spool: SpoolStats,
+    /// X-Racer's input counters.
+    pub xracer_stats: xracer::InputStats,
+    /// Wall time of the run, seconds.
+    pub wall_s: f64,
+}
+
+enum SpoolCommand {
+    Message(RecordedMessage),
+    /// Messages the input had to drop before they reached the spool queue.
+    Dropped {
+        start_ns: u64,
+        end_ns: u64,
+        count: u64,
+    },
+}
+
+/// Fan-out of validated messages to the spool and perception threads.
+struct Dispatcher {
+    spool_tx: SyncSender<SpoolCommand>,
+    perception_tx: SyncSender<RecordedMessage>,
+    counters: Arc<Counters>,
+    max_bytes: u64,
+    exclude: Vec<String>,
+    /// Spool queue overflow not yet reported to the spool: (first, last, count).
+    spool_overflow: Mutex<Option<(u64, u64, u64)>>,
+}
+
+/// The sensor message types the agent knows how to check, and the check.
+fn check_message(schema: &str, data: &[u8]) -> Result<(), String> {
+    let r = match schema {
+        s if s == foxglove::PointCloud::full_name() => {
+            foxglove::PointCloud::decode(data).map(|c| {
+                let stride = c.point_stride as usize;
+                if stride == 0 || c.data.len() % stride != 0 {
+                    Err(format!(
+                        "point cloud of {} bytes with point stride {stride}",
+                        c.data.len()
+                    ))
+                } else {
+                    Ok(())
+                }
+            })
+        }
+        s if s == foxglove::CompressedImage::full_name() => {
+            foxglove::CompressedImage::decode(data).map(|_| Ok(()))
+        }
+        s if s == foxglove::CameraCalibration::full_name() => {
+            foxglove::CameraCalibration::decode(data).map(|_| Ok(()))
+        }
+        s if s == foxglove::FrameTransform::full_name() => {
+            foxglove::FrameTransform::decode(data).map(|_| Ok(()))
+        }
+        s if s == pb::Odometry::full_name() => pb::Odometry::decode(data).map(|_| Ok(())),
+        s if s == pb::MapSet::full_name() => pb::MapSet::decode(data).map(|_| Ok(())),
+        other => {
+            return if rr_proto::descriptor_set_for(other).is_ok() {
+                Ok(())
+            } else {
+                Err(format!("unknown message type `{other}`"))
+            };
+        }
+    };
+    match r {
+        Ok(inner) => inner,
+        Err(e) => Err(format!("malformed {schema}: {e}")),
+    }
+}
+
+impl Dispatcher {
+    /// Checks `msg` and hands it on; `block` waits for room (replay), otherwise a full queue
+    /// drops the message and counts it (live input).
+    fn dispatch(&self, msg: RecordedMessage, block: bool) -> bool {
+        self.counters.received.fetch_add(1, Ordering::Relaxed);
+        if msg.data.len() as u64 > self.max_bytes {
+            self.counters.reject(
+                "oversize",
+                &format!(
+                    "{} bytes on `{}`, more than sensors.max_message_bytes = {}",
+                    msg.data.len(),
+                    msg.topic,
+                    self.max_bytes
+                ),
+            );
+            return true;
+        }
+        if let Err(e) = check_message(&msg.schema_name, &msg.data) {
+            let reason = if e.starts_with("unknown") {
+                "unknown_type"
+            } else {
+                "malformed"
+            };
+            self.counters
+                .reject(reason, &format!("on `{}`: {e}", msg.topic));
+            return true;
+        }
+        let spool = !self
+            .exclude
+            .iter()
+            .any(|p| msg.topic.starts_with(p.as_str()));
+        let for_perception = msg.topic.starts_with("/lidar/")
+            || msg.topic.starts_with("/camera/")
+            || &*msg.topic == "/odom"
+            || &*msg.topic == "/tf_static";
+        let t = msg.log_time_ns;
+        if for_perception {
+            if spool && !self.send_spool(SpoolCommand::Message(msg.clone()), t, block) {
+                return false;
+            }
+            if block {
+                if self.perception_tx.send(msg).is_err() {
+                    return false;
+                }
+            } else if let Err(TrySendError::Full(m)) = self.perception_tx.try_send(msg) {
+                self.counters.reject(
+                    "perception_backlog",
+                    &format!("perception is behind; `{}` skipped", m.topic),
+                );
+            }
+        } else if spool && !self.send_spool(SpoolCommand::Message(msg), t, block) {
+            return false;
+        }
+        true
+    }
+
+    fn send_spool(&self, cmd: SpoolCommand, t: u64, block: bool) -> bool {
+        if block {
+            return self.spool_tx.send(cmd).is_ok();
+        }
+        let mut overflow = self
+            .spool_overflow
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some((start_ns, end_ns, count)) = *overflow {
+            match self.spool_tx.try_send(SpoolCommand::Dropped {
+                start_ns,
+                end_ns,
+                count,
+            }) {
+                Ok(()) => *overflow = None,
+                Err(TrySendError::Full(_)) => {
+                    *overflow = Some((start_ns, t, count + 1));
+                    return true;
+                }
+                Err(TrySendError::Disconnected(_)) => return false,
+            }
+        }
+        match self.spool_tx.try_send(cmd) {
+            Ok(()) => true,
+            Err(TrySendError::Full(_)) => {
+                self.counters.reject(
+                    "spool_backlog",
+                    "the spool is behind; message recorded as a gap",
+                );
+                *overflow = Some(overflow.map_or((t, t, 1), |(s, _, n)| (s, t, n + 1)));
+                true
+            }
+            Err(TrySendError::Disconnected(_)) => false,
+        }
+    }
+}
+
+/// The spool thread: writes everything it receives, says loudly when the disk fails and keeps
+/// going (the spool records the gap).
+fn spool_thread(
+    mut spool: Spooler,
+    rx: Receiver<SpoolCommand>,
+    stats: Arc<Mutex<SpoolStats>>,
+) -> SpoolStats {
+    let mut errors = 0u64;
+    for cmd in rx {
+        let result = match cmd {
+            SpoolCommand::Message(m) => spool
+                .write_raw(&m.topic, &m.schema_name, m.log_time_ns, &m.data)
+                .map(|_| ()),
+            SpoolCommand::Dropped {
+                start_ns,
+                end_ns,
+                count,
+            } => {
+                spool.record_gap(start_ns, end_ns, count, "the spool queue was full");
+                Ok(())
+            }
+        };
+        if let Err(e) = result {
+            errors += 1;
+            if errors == 1 || errors.is_power_of_two() {
+                tracing::error!(errors, "SPOOL WRITE FAILED, data is being lost: {e}");
+            }
+        }
+        if let Ok(mut s) = stats.lock() {
+            *s = spool.stats();
+        }
+    }
+    if let Err(e) = spool.finalise_open() {
+        tracing::error!("spool: the last segment could not be finalised: {e}");
+    }
+    spool.stats()
+}
+
+/// Encoded maps for both publishers of a stack.
+fn publish_maps(
+    pubs: &MapPublishers,
+    map_set: &pb::MapSet,
+    grid: impl FnOnce() -> Vec<u8>,
+    counters: &Counters,
+) {
+    if let Some(p) = &pubs.compact {
+        match p.put(map_set.encode_to_vec()).wait() {
+            Ok(()) => {
+                counters.maps_published.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(e) => {
+                counters.publish_errors.fetch_add(1, Ordering::Relaxed);
+                tracing::debug!("publish failed: {e}");
+            }
+        }
+    }
+    if let Some(p) = &pubs.grid {
+        if p.put(grid()).wait().is_err() {
+            counters.publish_errors.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+struct PerceptionOutput {
+    maps: u64,
+    stats: xracer::InputStats,
+}
+
+/// The perception thread: X-Racer over the sensor stream, a map per complete LiDAR sweep at up
+/// to 10 Hz, published and spooled.
+fn perception_thread(
+    mut xr: XRacer,
+    rx: Receiver<RecordedMessage>,
+    transport: Arc<Transport>,
+    spool_tx: SyncSender<SpoolCommand>,
+    vehicle_id: String,
+    counters: Arc<Counters>,
+) -> PerceptionOutput {
+    let period_ns = 100_000_000u64;
+    let mut last_map: Option<u64> = None;
+    let mut pending: Option<(u64, usize)> = None;
+    let mut lidars: std::collections::BTreeSet<String> = Default::default();
+    let mut maps = 0u64;
+    let emit = |xr: &mut XRacer, stamp: u64, maps: &mut u64| match xr.maps(stamp) {
+        Ok(m) => {
+            *maps += 1;
+            let set = m.to_map_set(&vehicle_id, "rr-edge");
+            // The compact map carries what a planner needs, elevation (cm, i16) and
+            // traversability (u8): 3 bytes a cell, 48 KiB at the cpu preset, one Zenoh message
+            // without fragmentation. The spool keeps every layer.
+            let compact = pb::MapSet {
+                layers: set
+                    .layers
+                    .iter()
+                    .filter(|l| COMPACT_LAYERS.contains(&l.name.as_str()))
+                    .cloned()
+                    .collect(),
+                ..set.clone()
+            };
+            publish_maps(
+                &transport.xracer,
+                &compact,
+                || m.map.to_grid(xracer::ODOM_FRAME).encode_to_vec(),
+                &counters,
+            );
+            let msg = RecordedMessage {
+                topic: XRACER_MAP_TOPIC.into(),
+                schema_name: pb::MapSet::full_name().into(),
+                message_encoding: gridmap::recording::PROTOBUF_ENCODING.into(),
+                log_time_ns: stamp,
+                publish_time_ns: stamp,
+                sequence: 0,
+                data: set.encode_to_vec(),
+            };
+            let _ = spool_tx.try_send(SpoolCommand::Message(msg));
+        }
+        Err(e) => tracing::debug!("no X-Racer map at {stamp}: {e}"),
+    };
+    for m in rx {
+        let is_cloud = m.topic.starts_with("/lidar/");
+        if is_cloud {
+            lidars.insert(m.topic.to_string());
+        }
+        match xracer::recording::feed(&mut xr, &m) {
+            Ok(Some(stamp)) => {
+                let count = match pending {
+                    Some((p, n)) if p == stamp => n + 1,
+                    Some((p, _)) => {
+                        // A later sweep began before the earlier one was complete.
+                        if last_map.is_none_or(|l| p >= l + period_ns * 9 / 10) {
+                            emit(&mut xr, p, &mut maps);
+                            last_map = Some(p);
+                        }
+                        1
+                    }
+                    None => 1,
+                };
+                pending = Some((stamp, count));
+                if count >= lidars.len() {
+                    if last_map.is_none_or(|l| stamp >= l + period_ns * 9 / 10) {
+                        emit(&mut xr, stamp, &mut maps);
+                        last_map = Some(stamp);
+                    }
+                    pending = None;
+                }
+            }
+            Ok(None) => {}
+            Err(e) => counters.reject("malformed", &format!("on `{}`: {e}", m.topic)),
+        }
+    }
+    PerceptionOutput {
+        maps,
+        stats: xr.stats().clone(),
+    }
+}
+
+/// Runs the agent until the input ends (replay) or `stop` is set; returns what it did.
+pub async fn run(
+    config: EdgeConfig,
+    input: Input,
+    drive_id: &str,
+    xracer_config: XRacerConfig,
+    stop: Arc<AtomicBool>,
+) -> Result<RunReport, AgentError> {
+    let started = Instant::now();
+    let (spool, spool_open) = Spooler::open(config.spool_config(drive_id))?;
+    if !spool_open.recovered.is_empty() {
+        tracing::warn!(
+            "spool: salvaged {} segment(s) open at the last stop",
+            spool_open.recovered.len()
+        );
+    }
+    let xr = XRacer::new(xracer_config).map_err(|e| AgentError::XRacer(e.to_string()))?;
+    let transport = Arc::new(Transport::open(&config).await?);
+    let counters = Arc::new(Counters::default());
+    let spool_stats = Arc::new(Mutex::new(spool.stats()));
+    let (spool_tx, spool_rx) = sync_channel::<SpoolCommand>(1024);
+    let (perc_tx, perc_rx) = sync_channel::<RecordedMessage>(64);
+
+    let spool_handle = {
+        let stats = spool_stats.clone();
+        std::thread::Builder::new()
+            .name("spool".into())
+            .spawn(move || spool_thread(spool, spool_rx, stats))
+            .map_err(|_| AgentError::Thread("spool"))?
+    };
+    let perception_handle = {
+        let transport = transport.clone();
+        let spool_tx = spool_tx.clone();
+        let counters = counters.clone();
+        let vehicle = config.vehicle.id.clone();
+        std::thread::Builder::new()
+            .name("perception".into())
+            .spawn(move || perception_thread(xr, perc_rx, transport, spool_tx, vehicle, counters))
+            .map_err(|_| AgentError::Thread("perception"))?
+    };
+    let dispatcher = Arc::new(Dispatcher {
+        spool_tx,
+        perception_tx: perc_tx,
+        counters: counters.clone(),
+        max_bytes: config.sensors.max_message_bytes,
+        exclude: config.sensors.spool_exclude_prefixes.clone(),
+        spool_overflow: Mutex::new(None),
+    });
+
+    let status_task = {
+        let transport = transport.clone();
+        let counters = counters.clone();
+        let stats = spool_stats.clone();
+        let config = config.clone();
+        let stop = stop.clone();
+        tokio::spawn(async move {
+            let period = Duration::from_secs_f64(1.0 / config.publish.status_hz);
+            let mut last_maps = 0u64;
+            let mut last = Instant::now();
+            while !stop.load(Ordering::Relaxed) {
+                tokio::time::sleep(period).await;
+                let s = stats.lock().map(|s| *s).unwrap_or_default();
+                let maps = counters.maps_published.load(Ordering::Relaxed);
+                let dt = last.elapsed().as_secs_f64().max(1e-3);
+                let status = pb::VehicleStatus {
+                    vehicle_id: config.vehicle.id.clone(),
+                    timestamp: Some(rr_proto::timestamp_from_nanos(now_ns())),
+                    group: config.vehicle.group.clone(),
+                    spool_segments_pending: s.pending_segments,
+                    spool_bytes_pending: s.pending_bytes,
+                    spool_quota_bytes: config.spool_config("x").quota_bytes,
+                    map_rate_hz: (maps - last_maps) as f64 / dt,
+                    warnings: counters
+                        .reasons()
+                        .iter()
+                        .map(|(k, v)| format!("{k}: {v}"))
+                        .collect(),
+                    ..pb::VehicleStatus::default()
+                };
+                last_maps = maps;
+                last = Instant::now();
+                let _ = transport.status.put(status.encode_to_vec()).await;
+            }
+        })
+    };
+
+    // Input.
+    match input {
+        Input::Replay { path, speed } => {
+            let d = dispatcher.clone();
+            let stop = stop.clone();
+            let replay = tokio::task::spawn_blocking(move || replay(&path, speed, &d, &stop));
+            match replay.await {
+                Ok(r) => r?,
+                Err(_) => return Err(AgentError::Thread("replay")),
+            }
+        }
+        Input::Zenoh => {
+            let keys = transport.keys.clone();
+            let d = dispatcher.clone();
+            let counters = counters.clone();
+            let sub = transport
+                .session
+                .declare_subscriber(keys.sensors_all())
+                .callback(move |sample| {
+                    let key = sample.key_expr().as_str();
+                    let Some(topic) = keys.topic_of_sensor_key(key) else {
+                        return;
+                    };
+                    let encoding = sample.encoding().to_string();
+                    let Some(schema) = crate::transport::protobuf_schema(&encoding) else {
+                        counters.reject(
+                            "no_schema",
+                            &format!(
+                                "`{key}` has encoding `{encoding}`, not application/protobuf \
+                                 with the message type as its schema"
+                            ),
+                        );
+                        return;
+                    };
+                    // Log time is the arrival time, as an MCAP recorder stamps it.
+                    let stamp = now_ns();
+                    d.dispatch(
+                        RecordedMessage {
+                            topic: topic.into(),
+                            schema_name: schema.into(),
+                            message_encoding: gridmap::recording::PROTOBUF_ENCODING.into(),
+                            log_time_ns: stamp,
+                            publish_time_ns: stamp,
+                            sequence: 0,
+                            data: sample.payload().to_bytes().into_owned(),
+                        },
+                        false,
+                    );
+                })
+                .await
+                .map_err(|e| TransportError::Zenoh {
+                    action: "subscribe to the sensor topics".into(),
+                    message: e.to_string(),
+                })?;
+            while !stop.load(Ordering::Relaxed) {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            drop(sub);
+        }
+    }
+    // Drain: closing the dispatcher's senders ends perception, then the spool.
+    drop(dispatcher);
+    let perception = tokio::task::spawn_blocking(move || perception_handle.join())
+        .await
+        .map_err(|_| AgentError::Thread("perception"))?
+        .map_err(|_| AgentError::Thread("perception"))?;
+    let spool_final = tokio::task::spawn_blocking(move || spool_handle.join())
+        .await
+        .map_err(|_| AgentError::Thread("spool"))?
+        .map_err(|_| AgentError::Thread("spool"))?;
+    stop.store(true, Ordering::Relaxed);
+    status_task.abort();
+    if let Ok(t) = Arc::try_unwrap(transport) {
+        let _ = t.close().await;
+    }
+    Ok(RunReport {
+        spool_open,
+        received: counters.received.load(Ordering::Relaxed),
+        rejected: counters.reasons(),
+        xracer_maps: perception.maps,
+        maps_published: counters.maps_published.load(Ordering::Relaxed),
+        publish_errors: counters.publish_errors.load(Ordering::Relaxed),
+        spool: spool_final,
+        xracer_stats: perception.stats,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Reads a recording in log-time order and dispatches it, paced by `speed`.
+fn replay(
+    path: &std::path::Path,
+    speed: ReplaySpeed,
+    d: &Dispatcher,
+    stop: &AtomicBool,
+) -> Result<(), AgentError> {
+    let err = |message: String| AgentError::Replay {
+        path: path.to_path_buf(),
+        message,
+    };
+    let reader = RecordingReader::open_or_recover(path).map_err(|e| err(e.to_string()))?;
+    let start = Instant::now();
+    let mut first: Option<u64> = None;
+    for m in reader.messages() {
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                d.counters.reject("replay_damaged", &e.to_string());
+                continue;
+            }
+        };
+        if let ReplaySpeed::Factor(f) = speed {
+            let t0 = *first.get_or_insert(m.log_time_ns);
+            let due = Duration::from_secs_f64(m.log_time_ns.saturating_sub(t0) as f64 * 1e-9 / f);
+            if let Some(wait) = due.checked_sub(start.elapsed()) {
+                std::thread::sleep(wait);
+            }
+        }
+        if !d.dispatch(m, true) {
+            break;
+        }
+    }
+    Ok(())
+}
+
+fn now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+}

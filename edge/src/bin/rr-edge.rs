@@ -1,0 +1,211 @@
+//! `rr-edge`: the RoadRunner Fleet vehicle agent.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use edge::agent::{self, Input, ReplaySpeed};
+use edge::config::{EdgeConfig, SensorSource};
+use edge::spool::Spooler;
+
+#[derive(Parser)]
+#[command(
+    name = "rr-edge",
+    version,
+    about = "The RoadRunner Fleet vehicle agent"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Runs the agent: perception, publishing, spooling.
+    Run {
+        /// The configuration file (see deploy/edge.toml).
+        #[arg(long)]
+        config: PathBuf,
+        /// Replays this recording instead of subscribing to the sensor topics.
+        #[arg(long)]
+        replay: Option<PathBuf>,
+        /// Replay speed: `max`, `realtime` or a factor such as 2.0.
+        #[arg(long, default_value = "realtime")]
+        speed: ReplaySpeed,
+        /// Drive id for the spool's segments (default: the start time, UTC).
+        #[arg(long)]
+        drive_id: Option<String>,
+        /// X-Racer preset: `cpu` or `paper`.
+        #[arg(long, default_value = "cpu")]
+        xracer_preset: String,
+    },
+    /// Lists the spool's segments.
+    Spool {
+        /// The configuration file.
+        #[arg(long)]
+        config: PathBuf,
+    },
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Run {
+            config,
+            replay,
+            speed,
+            drive_id,
+            xracer_preset,
+        } => run(config, replay, speed, drive_id, &xracer_preset),
+        Command::Spool { config } => list_spool(config),
+    }
+}
+
+fn run(
+    config_path: PathBuf,
+    replay: Option<PathBuf>,
+    speed: ReplaySpeed,
+    drive_id: Option<String>,
+    preset: &str,
+) -> Result<()> {
+    let config = EdgeConfig::load(&config_path)?;
+    let input = match (replay, config.sensors.source) {
+        (Some(path), _) => {
+            anyhow::ensure!(
+                path.is_file(),
+                "--replay {}: no such file; give a recording made by rr-sim record",
+                path.display()
+            );
+            Input::Replay { path, speed }
+        }
+        (None, SensorSource::Zenoh) => Input::Zenoh,
+        (None, SensorSource::Replay) => anyhow::bail!(
+            "{}: sensors.source = \"replay\" needs --replay FILE",
+            config_path.display()
+        ),
+    };
+    let drive = drive_id.unwrap_or_else(|| {
+        let s = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs());
+        format!("d{s}")
+    });
+    anyhow::ensure!(
+        edge::keys::valid_id(&drive),
+        "--drive-id `{drive}`: use 1-64 characters of [A-Za-z0-9_-]"
+    );
+    let xracer_config = xracer::XRacerConfig::preset(preset)
+        .with_context(|| format!("--xracer-preset {preset}"))?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("start the async runtime")?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let report = runtime.block_on(async {
+        let s = stop.clone();
+        tokio::spawn(async move {
+            wait_for_signal().await;
+            tracing::info!("stopping: finishing the open segment");
+            s.store(true, Ordering::Relaxed);
+        });
+        agent::run(config, input, &drive, xracer_config, stop).await
+    })?;
+    println!(
+        "rr-edge: {} messages in {:.1} s; {} X-Racer maps, {} published ({} failed)",
+        report.received,
+        report.wall_s,
+        report.xracer_maps,
+        report.maps_published,
+        report.publish_errors
+    );
+    let s = &report.spool;
+    println!(
+        "spool: {} messages written, {} dropped into gaps, {} segments finalised, {} pending ({} bytes), {} write errors",
+        s.messages_written,
+        s.messages_dropped,
+        s.segments_finalised,
+        s.pending_segments,
+        s.pending_bytes,
+        s.write_errors
+    );
+    if !report.spool_open.recovered.is_empty() {
+        for (id, kept, lost) in &report.spool_open.recovered {
+            println!("spool: salvaged {id}: {kept} messages kept, {lost} bytes lost");
+        }
+    }
+    if report.rejected.is_empty() {
+        println!("rejected: none");
+    } else {
+        for (reason, n) in &report.rejected {
+            println!("rejected: {reason}: {n}");
+        }
+    }
+    Ok(())
+}
+
+async fn wait_for_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+fn list_spool(config_path: PathBuf) -> Result<()> {
+    let config = EdgeConfig::load(&config_path)?;
+    let (spool, report) = Spooler::open(config.spool_config("list"))
+        .with_context(|| format!("open the spool of {}", config_path.display()))?;
+    for (id, kept, lost) in &report.recovered {
+        println!("salvaged {id} (open at the last stop): {kept} messages kept, {lost} bytes lost");
+    }
+    println!("| segment | start | s | MiB | distance m | acked | gaps | tags |");
+    println!("|---|---|---:|---:|---:|---|---:|---|");
+    for s in spool.segments() {
+        let m = &s.manifest;
+        let t = |ts: &Option<rr_proto::Timestamp>| {
+            ts.as_ref()
+                .and_then(rr_proto::timestamp_to_nanos)
+                .unwrap_or(0)
+        };
+        println!(
+            "| {} | {} | {:.1} | {:.2} | {:.1} | {} | {} | {} |",
+            m.segment_id,
+            t(&m.start_time),
+            t(&m.end_time).saturating_sub(t(&m.start_time)) as f64 * 1e-9,
+            m.size_bytes as f64 / 1_048_576.0,
+            m.distance_m,
+            if s.acked { "yes" } else { "no" },
+            m.gaps.len(),
+            m.tags.join(",")
+        );
+    }
+    println!(
+        "{} segments, {} acknowledged",
+        report.segments, report.acked
+    );
+    Ok(())
+}
