@@ -485,6 +485,7 @@ pub async fn run(
     let transport = Arc::new(Transport::open(&config).await?);
     let counters = Arc::new(Counters::default());
     let spool_stats = Arc::new(Mutex::new(spool.stats()));
+    let quota_bytes = spool.config().quota_bytes;
     let (spool_tx, spool_rx) = sync_channel::<SpoolCommand>(1024);
     let (perc_tx, perc_rx) = sync_channel::<RecordedMessage>(64);
 
@@ -535,7 +536,7 @@ pub async fn run(
                     group: config.vehicle.group.clone(),
                     spool_segments_pending: s.pending_segments,
                     spool_bytes_pending: s.pending_bytes,
-                    spool_quota_bytes: config.spool_config("x").quota_bytes,
+                    spool_quota_bytes: quota_bytes,
                     map_rate_hz: (maps - last_maps) as f64 / dt,
                     warnings: counters
                         .reasons()
