@@ -7,7 +7,7 @@
 //! the slowest consumer, so nothing is dropped); live input never blocks Zenoh's threads and
 //! counts what it has to drop.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
@@ -22,11 +22,18 @@ use xracer::{XRacer, XRacerConfig};
 use zenoh::Wait;
 
 use crate::config::EdgeConfig;
+use crate::frames::{AssembledFrame, AssemblyStats, FrameAssembler};
 use crate::spool::{OpenReport, SpoolError, SpoolStats, Spooler};
 use crate::transport::{MapPublishers, Transport, TransportError};
+use crate::upload::{AckRequest, AckSink, SharedView, UploadService, UploadView};
+use roadrunner::model::StageTimes;
+use roadrunner::predictor::Predictor;
 
 /// Topic under which the agent spools X-Racer's maps (as `rr-xracer run` records them).
 pub const XRACER_MAP_TOPIC: &str = xracer::recording::MAP_TOPIC;
+
+/// Topic under which the agent spools the production model's maps.
+pub const ROADRUNNER_MAP_TOPIC: &str = "/roadrunner/map";
 
 /// Layers of the compact maps on `.../map`.
 pub const COMPACT_LAYERS: [&str; 2] = ["elevation", "traversability"];
@@ -93,6 +100,8 @@ pub enum Input {
     },
     /// The vehicle's sensor topics over Zenoh, until the agent is stopped.
     Zenoh,
+    /// No sensor input: the agent only serves the spool to the hub (a parked vehicle).
+    Idle,
 }
 
 /// Why messages were rejected or dropped, by reason; shared by the threads.
@@ -106,6 +115,10 @@ pub struct Counters {
     pub maps_published: AtomicU64,
     /// Publications that failed (network).
     pub publish_errors: AtomicU64,
+    /// RoadRunner maps made.
+    pub roadrunner_maps: AtomicU64,
+    /// Frame-to-publish latencies of the RoadRunner maps, ms (the newest 100,000).
+    latencies_ms: Mutex<VecDeque<f32>>,
 }
 
 impl Counters {
@@ -120,6 +133,27 @@ impl Counters {
         if *n == 1 || n.is_power_of_two() {
             tracing::warn!(reason, count = *n, "rejected: {detail}");
         }
+    }
+
+    fn record_latency(&self, ms: f32) {
+        let mut l = self
+            .latencies_ms
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if l.len() >= 100_000 {
+            l.pop_front();
+        }
+        l.push_back(ms);
+    }
+
+    /// The frame-to-publish latencies recorded so far, ms.
+    pub fn latencies_ms(&self) -> Vec<f32> {
+        self.latencies_ms
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .iter()
+            .copied()
+            .collect()
     }
 
     /// The counts by reason.
@@ -148,6 +182,26 @@ pub struct RunReport {
     pub publish_errors: u64,
     /// The spool's counters at the end.
     pub spool: SpoolStats,
+    /// Segment chunks served to the hub.
+    pub upload_chunks: u64,
+    /// Bytes served to the hub.
+    pub upload_bytes: u64,
+    /// Acknowledgements recorded.
+    pub upload_acks: u64,
+    /// Finalised segments still unacknowledged at the end.
+    pub upload_pending: u64,
+    /// The production model that ran (version and weights sha256), if one did.
+    pub model: Option<(String, String)>,
+    /// RoadRunner maps made.
+    pub roadrunner_maps: u64,
+    /// What the frame assembler did.
+    pub frames: AssemblyStats,
+    /// Frame-to-publish latency of the RoadRunner maps, ms: 50th and 99th percentile.
+    pub latency_p50_ms: f64,
+    /// See `latency_p50_ms`.
+    pub latency_p99_ms: f64,
+    /// Mean network time per stage, ms.
+    pub stage_ms: StageTimes,
     /// X-Racer's input counters.
     pub xracer_stats: xracer::InputStats,
     /// Wall time of the run, seconds.
@@ -162,12 +216,18 @@ enum SpoolCommand {
         end_ns: u64,
         count: u64,
     },
+    /// The hub's acknowledgement of a segment.
+    Ack(AckRequest),
+    /// Finalise the open segment now (the input ended), so the hub can take it.
+    Finalise(tokio::sync::oneshot::Sender<()>),
 }
 
 /// Fan-out of validated messages to the spool and perception threads.
 struct Dispatcher {
     spool_tx: SyncSender<SpoolCommand>,
     perception_tx: SyncSender<RecordedMessage>,
+    /// The RoadRunner thread's queue, when a model runs.
+    roadrunner_tx: Option<SyncSender<(RecordedMessage, Instant)>>,
     counters: Arc<Counters>,
     max_bytes: u64,
     exclude: Vec<String>,
@@ -256,6 +316,19 @@ impl Dispatcher {
             if spool && !self.send_spool(SpoolCommand::Message(msg.clone()), t, block) {
                 return false;
             }
+            if let Some(rr) = &self.roadrunner_tx {
+                let item = (msg.clone(), Instant::now());
+                if block {
+                    if rr.send(item).is_err() {
+                        return false;
+                    }
+                } else if let Err(TrySendError::Full((m, _))) = rr.try_send(item) {
+                    self.counters.reject(
+                        "roadrunner_backlog",
+                        &format!("the network is behind; `{}` skipped", m.topic),
+                    );
+                }
+            }
             if block {
                 if self.perception_tx.send(msg).is_err() {
                     return false;
@@ -315,10 +388,35 @@ fn spool_thread(
     mut spool: Spooler,
     rx: Receiver<SpoolCommand>,
     stats: Arc<Mutex<SpoolStats>>,
+    view: SharedView,
 ) -> SpoolStats {
     let mut errors = 0u64;
+    let shape = |s: &SpoolStats| (s.segments_finalised, s.segments_evicted, s.pending_segments);
+    let mut last_shape = None;
+    let refresh = |spool: &Spooler, last: &mut Option<(u64, u64, u64)>, force: bool| {
+        let now = shape(&spool.stats());
+        if force || *last != Some(now) {
+            *last = Some(now);
+            if let Ok(mut v) = view.lock() {
+                *v = UploadView::of(spool);
+            }
+        }
+    };
+    refresh(&spool, &mut last_shape, true);
     for cmd in rx {
         let result = match cmd {
+            SpoolCommand::Ack(req) => {
+                let r = crate::upload::apply_ack(&mut spool, &req.segment_id, &req.sha256);
+                refresh(&spool, &mut last_shape, true);
+                let _ = req.reply.send(r);
+                Ok(())
+            }
+            SpoolCommand::Finalise(done) => {
+                let r = spool.finalise_open().map(|_| ());
+                refresh(&spool, &mut last_shape, true);
+                let _ = done.send(());
+                r
+            }
             SpoolCommand::Message(m) => spool
                 .write_raw(&m.topic, &m.schema_name, m.log_time_ns, &m.data)
                 .map(|_| ()),
@@ -340,6 +438,7 @@ fn spool_thread(
         if let Ok(mut s) = stats.lock() {
             *s = spool.stats();
         }
+        refresh(&spool, &mut last_shape, false);
     }
     if let Err(e) = spool.finalise_open() {
         tracing::error!("spool: the last segment could not be finalised: {e}");
@@ -465,36 +564,331 @@ fn perception_thread(
     }
 }
 
+/// The production model as the agent runs it.
+pub struct ProductionModel {
+    /// The loaded network.
+    pub predictor: Predictor,
+    /// Its version: the registry's when the slot names one, else the weights' short hash.
+    pub version: String,
+}
+
+impl std::fmt::Debug for ProductionModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ProductionModel")
+            .field("version", &self.version)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The production slot of a model slot directory: `<slot_dir>/production`, a model artifact
+/// directory (or a link to one of the A/B slots).
+pub fn production_slot(slot_dir: &std::path::Path) -> PathBuf {
+    slot_dir.join("production")
+}
+
+/// Loads the model in `dir` (its hash verified) on the configured device; the version comes
+/// from a `version` file beside the weights when the registry wrote one.
+pub fn load_model(dir: &std::path::Path, device: &str) -> Result<ProductionModel, String> {
+    let device = match device {
+        "cuda" if tch::Cuda::is_available() => tch::Device::Cuda(0),
+        "cuda" => {
+            tracing::warn!("model.device = \"cuda\" but no CUDA device is visible: using the CPU");
+            tch::Device::Cpu
+        }
+        _ => tch::Device::Cpu,
+    };
+    let predictor = Predictor::load(dir, device).map_err(|e| e.to_string())?;
+    let version = std::fs::read_to_string(dir.join("version"))
+        .ok()
+        .map(|v| v.trim().to_string())
+        .filter(|v| crate::keys::valid_id(v))
+        .unwrap_or_else(|| {
+            let sha = &predictor.manifest().weights_sha256;
+            format!("sha-{}", &sha[..sha.len().min(12)])
+        });
+    Ok(ProductionModel { predictor, version })
+}
+
+struct RoadRunnerOutput {
+    frames: AssemblyStats,
+    stage_sum: StageTimes,
+    predicted: u64,
+}
+
+/// The RoadRunner thread: frames from the sensor stream, the network on the newest one, its
+/// maps published and spooled with the model version, the prediction fed back as the next prior.
+fn roadrunner_thread(
+    model: ProductionModel,
+    xracer_config: XRacerConfig,
+    rx: Receiver<(RecordedMessage, Instant)>,
+    transport: Arc<Transport>,
+    spool_tx: SyncSender<SpoolCommand>,
+    vehicle_id: String,
+    counters: Arc<Counters>,
+) -> RoadRunnerOutput {
+    let cfg = model.predictor.manifest().config.clone();
+    let mut asm = FrameAssembler::new(
+        &cfg.cameras,
+        cfg.grid_rows.max(1) as usize,
+        cfg.grid_cols.max(1) as usize,
+        cfg.resolution_m,
+        cfg.elevation_scale as f32,
+        &xracer_config,
+    );
+    let source = pb::map_source::Kind::Roadrunner(pb::ModelSource {
+        model_version: model.version.clone(),
+        artifact_sha256: model.predictor.manifest().weights_sha256.clone(),
+        shadow: false,
+    });
+    let mut out = RoadRunnerOutput {
+        frames: AssemblyStats::default(),
+        stage_sum: StageTimes::default(),
+        predicted: 0,
+    };
+    // When the due frame became due (its newest image reached the agent).
+    let mut due_since: Option<Instant> = None;
+    let feed = |asm: &mut FrameAssembler, m: &RecordedMessage| -> bool {
+        let was_due = asm.due_stamp();
+        if let Err(e) = asm.feed(m) {
+            counters.reject(
+                "malformed",
+                &format!("on `{}` (RoadRunner input): {e}", m.topic),
+            );
+        }
+        asm.due_stamp() != was_due
+    };
+    while let Ok((m, arrived)) = rx.recv() {
+        let mut now_log = m.log_time_ns;
+        if feed(&mut asm, &m) {
+            due_since = Some(arrived);
+        }
+        // Everything that queued during the last prediction: only the newest frame runs.
+        while let Ok((m, arrived)) = rx.try_recv() {
+            now_log = m.log_time_ns;
+            if feed(&mut asm, &m) {
+                due_since = Some(arrived);
+            }
+        }
+        let Some(frame) = asm.take_ready(now_log) else {
+            continue;
+        };
+        let arrived = due_since.take().unwrap_or_else(Instant::now);
+        let Some(map) = run_frame(&model.predictor, &mut asm, frame, &mut out, &counters) else {
+            continue;
+        };
+        let set = map.to_map_set(
+            xracer::ODOM_FRAME,
+            &vehicle_id,
+            source.clone(),
+            out.predicted,
+            xracer::XRacerMaps::encoding,
+        );
+        publish_maps(
+            &transport.roadrunner,
+            &set,
+            || map.to_grid(xracer::ODOM_FRAME).encode_to_vec(),
+            &counters,
+        );
+        counters.roadrunner_maps.fetch_add(1, Ordering::Relaxed);
+        counters.record_latency(arrived.elapsed().as_secs_f32() * 1e3);
+        let msg = RecordedMessage {
+            topic: ROADRUNNER_MAP_TOPIC.into(),
+            schema_name: pb::MapSet::full_name().into(),
+            message_encoding: gridmap::recording::PROTOBUF_ENCODING.into(),
+            log_time_ns: map.timestamp_ns(),
+            publish_time_ns: now_log,
+            sequence: 0,
+            data: set.encode_to_vec(),
+        };
+        let _ = spool_tx.try_send(SpoolCommand::Message(msg));
+    }
+    out.frames = asm.stats();
+    out
+}
+
+/// One frame through the network: the prediction as a map (remembered as the next prior), or
+/// `None` with the failure counted.
+fn run_frame(
+    predictor: &Predictor,
+    asm: &mut FrameAssembler,
+    frame: AssembledFrame,
+    out: &mut RoadRunnerOutput,
+    counters: &Counters,
+) -> Option<gridmap::GridMap> {
+    let p = match predictor.predict(&frame.frame) {
+        Ok(p) => p,
+        Err(e) => {
+            counters.reject(
+                "roadrunner_frame",
+                &format!("frame {}: {e}", frame.frame.stamp_ns),
+            );
+            return None;
+        }
+    };
+    let t = &p.times;
+    let s = &mut out.stage_sum;
+    s.prepare_ms += t.prepare_ms;
+    s.trunk_ms += t.trunk_ms;
+    s.lift_ms += t.lift_ms;
+    s.splat_ms += t.splat_ms;
+    s.lidar_ms += t.lidar_ms;
+    s.decoders_ms += t.decoders_ms;
+    s.median_ms += t.median_ms;
+    out.predicted += 1;
+    match asm.prediction_map(
+        frame.pose,
+        frame.frame.stamp_ns,
+        p.elevation,
+        p.traversability,
+    ) {
+        Ok(m) => Some(m),
+        Err(e) => {
+            counters.reject("roadrunner_frame", &e);
+            None
+        }
+    }
+}
+
+/// How one run goes: the spool's drive id, X-Racer's configuration, the model, and how long to
+/// keep serving the hub after the input ends.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Drive id for the spool's segments.
+    pub drive_id: String,
+    /// X-Racer's configuration.
+    pub xracer: XRacerConfig,
+    /// The production model's artifact directory; `None`: the configuration's production slot.
+    pub model_dir: Option<PathBuf>,
+    /// After the input ends, keep serving the spool until the hub has acknowledged every
+    /// segment or this long has passed (zero: stop at once).
+    pub linger: Duration,
+}
+
 /// Runs the agent until the input ends (replay) or `stop` is set; returns what it did.
 pub async fn run(
     config: EdgeConfig,
     input: Input,
-    drive_id: &str,
-    xracer_config: XRacerConfig,
+    options: RunOptions,
     stop: Arc<AtomicBool>,
 ) -> Result<RunReport, AgentError> {
     let started = Instant::now();
-    let (spool, spool_open) = Spooler::open(config.spool_config(drive_id))?;
+    let RunOptions {
+        drive_id,
+        xracer: xracer_config,
+        model_dir,
+        linger,
+    } = options;
+    let (spool, spool_open) = Spooler::open(config.spool_config(&drive_id))?;
     if !spool_open.recovered.is_empty() {
         tracing::warn!(
             "spool: salvaged {} segment(s) open at the last stop",
             spool_open.recovered.len()
         );
     }
-    let xr = XRacer::new(xracer_config).map_err(|e| AgentError::XRacer(e.to_string()))?;
-    let transport = Arc::new(Transport::open(&config).await?);
+    let xr = XRacer::new(xracer_config.clone()).map_err(|e| AgentError::XRacer(e.to_string()))?;
     let counters = Arc::new(Counters::default());
+    // No model is no reason to stop: X-Racer still maps and the spool still records, and the
+    // hub can install one. Loading happens before the transport so a slow load delays no map.
+    let model = if input == Input::Idle {
+        None
+    } else {
+        let dir = model_dir.unwrap_or_else(|| production_slot(&config.model.slot_dir));
+        if dir.exists() {
+            let d = dir.clone();
+            let device = config.model.device.clone();
+            match tokio::task::spawn_blocking(move || load_model(&d, &device)).await {
+                Ok(Ok(m)) => {
+                    tracing::info!(version = %m.version, "production model loaded from {}", dir.display());
+                    Some(m)
+                }
+                Ok(Err(e)) => {
+                    counters.reject(
+                        "model_load",
+                        &format!("{}: {e}; running X-Racer only", dir.display()),
+                    );
+                    None
+                }
+                Err(_) => return Err(AgentError::Thread("model load")),
+            }
+        } else {
+            tracing::warn!(
+                "no production model at {}: running X-Racer only until one is installed",
+                dir.display()
+            );
+            None
+        }
+    };
+    let model_id = model.as_ref().map(|m| {
+        (
+            m.version.clone(),
+            m.predictor.manifest().weights_sha256.clone(),
+        )
+    });
+    let transport = Arc::new(Transport::open(&config).await?);
     let spool_stats = Arc::new(Mutex::new(spool.stats()));
     let quota_bytes = spool.config().quota_bytes;
     let (spool_tx, spool_rx) = sync_channel::<SpoolCommand>(1024);
     let (perc_tx, perc_rx) = sync_channel::<RecordedMessage>(64);
+    let view: SharedView = Arc::new(Mutex::new(UploadView::of(&spool)));
 
     let spool_handle = {
         let stats = spool_stats.clone();
+        let view = view.clone();
         std::thread::Builder::new()
             .name("spool".into())
-            .spawn(move || spool_thread(spool, spool_rx, stats))
+            .spawn(move || spool_thread(spool, spool_rx, stats, view))
             .map_err(|_| AgentError::Thread("spool"))?
+    };
+    // The upload's acks reach the spool thread through this slot, emptied at shutdown so the
+    // spool thread ends even if Zenoh keeps a queryable's callback alive a little longer.
+    let ack_slot: Arc<Mutex<Option<SyncSender<SpoolCommand>>>> =
+        Arc::new(Mutex::new(Some(spool_tx.clone())));
+    let ack_sink: AckSink = {
+        let slot = ack_slot.clone();
+        Arc::new(move |req: AckRequest| {
+            let guard = slot
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            let Some(tx) = guard.as_ref() else {
+                return false;
+            };
+            match tx.try_send(SpoolCommand::Ack(req)) {
+                Ok(()) => true,
+                Err(TrySendError::Full(SpoolCommand::Ack(req))) => {
+                    let _ = req
+                        .reply
+                        .send(Err("the spool is busy; retry the ack".into()));
+                    true
+                }
+                Err(_) => false,
+            }
+        })
+    };
+    let upload = UploadService::start(
+        &transport.session,
+        &transport.keys,
+        &config.vehicle.id,
+        view.clone(),
+        ack_sink,
+    )
+    .await?;
+    let (rr_tx, rr_handle) = match model {
+        Some(model) => {
+            let (tx, rx) = sync_channel::<(RecordedMessage, Instant)>(256);
+            let transport = transport.clone();
+            let spool_tx = spool_tx.clone();
+            let counters = counters.clone();
+            let vehicle = config.vehicle.id.clone();
+            let xc = xracer_config.clone();
+            let h = std::thread::Builder::new()
+                .name("roadrunner".into())
+                .spawn(move || {
+                    roadrunner_thread(model, xc, rx, transport, spool_tx, vehicle, counters)
+                })
+                .map_err(|_| AgentError::Thread("roadrunner"))?;
+            (Some(tx), Some(h))
+        }
+        None => (None, None),
     };
     let perception_handle = {
         let transport = transport.clone();
@@ -509,6 +903,7 @@ pub async fn run(
     let dispatcher = Arc::new(Dispatcher {
         spool_tx,
         perception_tx: perc_tx,
+        roadrunner_tx: rr_tx,
         counters: counters.clone(),
         max_bytes: config.sensors.max_message_bytes,
         exclude: config.sensors.spool_exclude_prefixes.clone(),
@@ -553,6 +948,7 @@ pub async fn run(
     };
 
     // Input.
+    let input_was_idle = input == Input::Idle;
     match input {
         Input::Replay { path, speed } => {
             let d = dispatcher.clone();
@@ -611,9 +1007,48 @@ pub async fn run(
             }
             drop(sub);
         }
+        Input::Idle => {}
     }
-    // Drain: closing the dispatcher's senders ends perception, then the spool.
+    let linger = if input_was_idle && linger.is_zero() {
+        Duration::from_secs(600)
+    } else {
+        linger
+    };
+    if !linger.is_zero() && !stop.load(Ordering::Relaxed) {
+        // The input ended: finalise the open segment so the hub can take it, then serve until
+        // it has acknowledged everything (or the linger ends, or the agent is stopped).
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        if dispatcher.spool_tx.send(SpoolCommand::Finalise(tx)).is_ok() {
+            let _ = rx.await;
+        }
+        let until = Instant::now() + linger;
+        let pending = || view.lock().map_or(0, |v| v.pending.len());
+        tracing::info!(
+            "input ended: serving {} spool segment(s) to the hub for up to {:.0} s",
+            pending(),
+            linger.as_secs_f64()
+        );
+        while pending() > 0 && Instant::now() < until && !stop.load(Ordering::Relaxed) {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+    let upload_counters = upload.counters.clone();
+    drop(upload);
+    ack_slot
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .take();
+    // Drain: closing the dispatcher's senders ends perception and RoadRunner, then the spool.
     drop(dispatcher);
+    let rr = match rr_handle {
+        Some(h) => Some(
+            tokio::task::spawn_blocking(move || h.join())
+                .await
+                .map_err(|_| AgentError::Thread("roadrunner"))?
+                .map_err(|_| AgentError::Thread("roadrunner"))?,
+        ),
+        None => None,
+    };
     let perception = tokio::task::spawn_blocking(move || perception_handle.join())
         .await
         .map_err(|_| AgentError::Thread("perception"))?
@@ -627,6 +1062,7 @@ pub async fn run(
     if let Ok(t) = Arc::try_unwrap(transport) {
         let _ = t.close().await;
     }
+    let latencies = counters.latencies_ms();
     Ok(RunReport {
         spool_open,
         received: counters.received.load(Ordering::Relaxed),
@@ -635,9 +1071,44 @@ pub async fn run(
         maps_published: counters.maps_published.load(Ordering::Relaxed),
         publish_errors: counters.publish_errors.load(Ordering::Relaxed),
         spool: spool_final,
+        upload_chunks: upload_counters.chunks_served.load(Ordering::Relaxed),
+        upload_bytes: upload_counters.bytes_served.load(Ordering::Relaxed),
+        upload_acks: upload_counters.acks.load(Ordering::Relaxed),
+        upload_pending: spool_final.pending_segments,
+        model: model_id,
+        roadrunner_maps: counters.roadrunner_maps.load(Ordering::Relaxed),
+        frames: rr.as_ref().map(|r| r.frames).unwrap_or_default(),
+        latency_p50_ms: percentile(&latencies, 0.50),
+        latency_p99_ms: percentile(&latencies, 0.99),
+        stage_ms: rr.as_ref().map(mean_stages).unwrap_or_default(),
         xracer_stats: perception.stats,
         wall_s: started.elapsed().as_secs_f64(),
     })
+}
+
+/// The `q` quantile (nearest rank) of `values`; 0 when empty.
+pub fn percentile(values: &[f32], q: f64) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f32::total_cmp);
+    let rank = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len());
+    f64::from(v[rank - 1])
+}
+
+fn mean_stages(r: &RoadRunnerOutput) -> StageTimes {
+    let n = r.predicted.max(1) as f64;
+    let s = &r.stage_sum;
+    StageTimes {
+        prepare_ms: s.prepare_ms / n,
+        trunk_ms: s.trunk_ms / n,
+        lift_ms: s.lift_ms / n,
+        splat_ms: s.splat_ms / n,
+        lidar_ms: s.lidar_ms / n,
+        decoders_ms: s.decoders_ms / n,
+        median_ms: s.median_ms / n,
+    }
 }
 
 /// Reads a recording in log-time order and dispatches it, paced by `speed`.

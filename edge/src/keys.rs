@@ -74,11 +74,40 @@ impl VehicleKeys {
         self.key("sensors/**")
     }
 
+    /// The spool's index of unacknowledged segments (queryable, `roadrunner.v1.SegmentIndex`).
+    pub fn spool_index(&self) -> String {
+        self.key("spool/index")
+    }
+
+    /// The bytes of one spool segment (queryable, parameters `offset` and `length`).
+    pub fn spool_segment(&self, segment_id: &str) -> String {
+        self.key(&format!("spool/segment/{segment_id}"))
+    }
+
+    /// The hub's acknowledgement of one segment (queryable, `roadrunner.v1.SegmentAck`).
+    pub fn spool_ack(&self, segment_id: &str) -> String {
+        self.key(&format!("spool/ack/{segment_id}"))
+    }
+
     /// The recording topic of a sensor key, the inverse of [`Self::sensor`].
     pub fn topic_of_sensor_key(&self, key: &str) -> Option<String> {
         let prefix = self.key("sensors/");
         key.strip_prefix(&prefix).map(|rest| format!("/{rest}"))
     }
+}
+
+/// Bytes per upload chunk the hub asks for: 1 MiB, well above Zenoh's 64 KiB fragment size
+/// (so per-query overhead is small) and small enough that a lost link costs one chunk.
+pub const UPLOAD_CHUNK_BYTES: u64 = 1 << 20;
+
+/// The most bytes a vehicle serves in one chunk reply.
+pub const MAX_UPLOAD_CHUNK_BYTES: u64 = 4 << 20;
+
+/// The vehicle id in a key `fleet/<vehicle>/...`.
+pub fn vehicle_of_key(key: &str) -> Option<&str> {
+    let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?;
+    let id = rest.split('/').next()?;
+    valid_id(id).then_some(id)
 }
 
 /// Liveliness tokens of every vehicle, for the hub and `rr-fleet status`.
@@ -103,6 +132,9 @@ mod tests {
             Some("/lidar/front/points")
         );
         assert_eq!(k.topic_of_sensor_key("fleet/veh-2/sensors/odom"), None);
+        assert_eq!(k.spool_segment("s-1"), "fleet/veh-1/spool/segment/s-1");
+        assert_eq!(vehicle_of_key("fleet/veh-1/alive"), Some("veh-1"));
+        assert_eq!(vehicle_of_key("fleet/a*b/alive"), None);
         assert!(valid_id("veh_2-A"));
         for bad in ["", "a/b", "a*", "$x", &"x".repeat(65)] {
             assert!(!valid_id(bad), "{bad}");

@@ -4,6 +4,8 @@
 
 pub mod agent;
 pub mod config;
+pub mod frames;
 pub mod keys;
 pub mod spool;
 pub mod transport;
+pub mod upload;

@@ -703,6 +703,18 @@ impl Spooler {
         Ok(manifest)
     }
 
+    /// Gaps recorded but not yet written into any finalised manifest (closed ones, then the open
+    /// one), for the upload index: the hub learns of a gap before its segment is finalised.
+    pub fn unreported_gaps(&self) -> Vec<SpoolGap> {
+        let carried = self.open.as_ref().map(open_gaps).unwrap_or_default();
+        carried
+            .iter()
+            .chain(&self.state.pending_gaps)
+            .chain(&self.state.open_gap)
+            .map(GapRecord::to_proto)
+            .collect()
+    }
+
     /// Records the hub's acknowledgement of a segment (durably: the marker is fsynced), which
     /// makes it evictable. Acknowledging twice is fine.
     pub fn ack(&mut self, segment_id: &str) -> Result<(), SpoolError> {

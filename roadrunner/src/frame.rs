@@ -84,6 +84,67 @@ pub fn image_tensor(image: &RgbImage) -> Result<tch::Tensor, ImageError> {
     Ok(((chw - mean) / std).f_contiguous()?)
 }
 
+/// Why a camera's JPEG gave no network image.
+#[derive(Debug, thiserror::Error)]
+pub enum JpegError {
+    /// The decoder failed (damaged or truncated data).
+    #[error("the JPEG does not decode ({0})")]
+    Decode(#[from] jpeg_decoder::Error),
+    /// It decodes, but not to an image the network takes.
+    #[error("{0}")]
+    Unsupported(String),
+}
+
+impl RgbImage {
+    /// Decodes a JPEG into interleaved RGB8 (grayscale spread to three channels). With
+    /// `expected`, the header's size is checked before decoding, so a damaged header cannot make
+    /// the decoder allocate a huge image.
+    pub fn from_jpeg(bytes: &[u8], expected: Option<[u32; 2]>) -> Result<Self, JpegError> {
+        let mut decoder = jpeg_decoder::Decoder::new(bytes);
+        decoder.read_info()?;
+        let info = decoder
+            .info()
+            .ok_or_else(|| JpegError::Unsupported("the JPEG has no frame header".into()))?;
+        let (w, h) = (u32::from(info.width), u32::from(info.height));
+        if let Some([ew, eh]) = expected
+            && [w, h] != [ew, eh]
+        {
+            return Err(JpegError::Unsupported(format!(
+                "the JPEG is {w} x {h} but {ew} x {eh} is expected"
+            )));
+        }
+        let pixels = decoder.decode()?;
+        let n = w as usize * h as usize;
+        let data = match info.pixel_format {
+            jpeg_decoder::PixelFormat::RGB24 => pixels,
+            // A grayscale camera still feeds the RGB trunk: the same value in every channel.
+            jpeg_decoder::PixelFormat::L8 => pixels.iter().flat_map(|&v| [v, v, v]).collect(),
+            jpeg_decoder::PixelFormat::L16 => {
+                return Err(JpegError::Unsupported(
+                    "the JPEG has more than 8 bits per sample (lossless grayscale); record the cameras as 8-bit JPEGs".into(),
+                ));
+            }
+            jpeg_decoder::PixelFormat::CMYK32 => {
+                return Err(JpegError::Unsupported(
+                    "the JPEG is CMYK, which has no single RGB reading; record the cameras as RGB (or grayscale) JPEGs".into(),
+                ));
+            }
+        };
+        if data.len() != n * 3 {
+            return Err(JpegError::Unsupported(format!(
+                "the JPEG decoded to {} bytes, {w} x {h} RGB needs {}",
+                data.len(),
+                n * 3
+            )));
+        }
+        Ok(Self {
+            width: w,
+            height: h,
+            data,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -12,7 +12,7 @@ use hindsight::dataset::shard::{CameraSample, SampleData, Shard};
 use hindsight::dataset::snapshot::{Snapshot, Split};
 use hindsight::dataset::{DatasetError, LossWeights, WeightHistogram};
 use roadrunner::config::ModelConfig;
-use roadrunner::frame::{CameraInput, Frame, RgbImage};
+use roadrunner::frame::{CameraInput, Frame, JpegError, RgbImage};
 use tch::{Device, Tensor};
 
 /// The label layers the targets come from (paper Algorithm 1's output).
@@ -146,56 +146,19 @@ fn mat4(m: &[f32; 16]) -> [[f64; 4]; 4] {
 /// Decodes one camera's JPEG into interleaved RGB8, checking it against the size the sample
 /// records (before decoding, so a damaged header cannot make the decoder allocate a huge image).
 fn decode_camera(stamp_ns: u64, name: &str, cam: &CameraSample) -> Result<RgbImage, DataError> {
-    let jpeg_err = |source| DataError::Jpeg {
-        stamp_ns,
-        camera: name.to_string(),
-        source,
-    };
-    let image_err = |reason: String| DataError::Image {
-        stamp_ns,
-        camera: name.to_string(),
-        reason,
-    };
-    let mut decoder = jpeg_decoder::Decoder::new(cam.jpeg.as_slice());
-    decoder.read_info().map_err(jpeg_err)?;
-    let info = decoder
-        .info()
-        .ok_or_else(|| image_err("the JPEG has no frame header; rebuild the snapshot".into()))?;
-    let (w, h) = (u32::from(info.width), u32::from(info.height));
-    if [w, h] != cam.size {
-        return Err(image_err(format!(
-            "the JPEG is {w} x {h} but the sample records {} x {}; the shard is inconsistent: rebuild the snapshot",
-            cam.size[0], cam.size[1]
-        )));
-    }
-    let pixels = decoder.decode().map_err(jpeg_err)?;
-    let n = w as usize * h as usize;
-    let data = match info.pixel_format {
-        jpeg_decoder::PixelFormat::RGB24 => pixels,
-        // A grayscale camera still feeds the RGB trunk: the same value in every channel.
-        jpeg_decoder::PixelFormat::L8 => pixels.iter().flat_map(|&v| [v, v, v]).collect(),
-        jpeg_decoder::PixelFormat::L16 => {
-            return Err(image_err(
-                "the JPEG has more than 8 bits per sample (lossless grayscale); record the cameras as 8-bit JPEGs".into(),
-            ));
-        }
-        jpeg_decoder::PixelFormat::CMYK32 => {
-            return Err(image_err(
-                "the JPEG is CMYK, which has no single RGB reading; record the cameras as RGB (or grayscale) JPEGs".into(),
-            ));
-        }
-    };
-    if data.len() != n * 3 {
-        return Err(image_err(format!(
-            "the JPEG decoded to {} bytes, {w} x {h} RGB needs {}; rebuild the snapshot",
-            data.len(),
-            n * 3
-        )));
-    }
-    Ok(RgbImage {
-        width: w,
-        height: h,
-        data,
+    RgbImage::from_jpeg(&cam.jpeg, Some(cam.size)).map_err(|e| match e {
+        JpegError::Decode(source) => DataError::Jpeg {
+            stamp_ns,
+            camera: name.to_string(),
+            source,
+        },
+        JpegError::Unsupported(reason) => DataError::Image {
+            stamp_ns,
+            camera: name.to_string(),
+            reason: format!(
+                "{reason}; rebuild the snapshot (or record the cameras as 8-bit RGB JPEGs)"
+            ),
+        },
     })
 }
 

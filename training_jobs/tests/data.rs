@@ -476,10 +476,7 @@ fn samples_that_do_not_fit_the_model_are_refused_with_what_to_do() {
     );
     // The JPEG itself is still 176 x 128: decoding says the sample is inconsistent.
     let err = frame_from_sample(&wide, &names).unwrap_err().to_string();
-    assert!(
-        err.contains("176 x 128 but the sample records 512 x 384"),
-        "{err}"
-    );
+    assert!(err.contains("176 x 128 but 512 x 384 is expected"), "{err}");
 }
 
 #[test]

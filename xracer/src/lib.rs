@@ -257,6 +257,43 @@ impl PointFilter {
         }
         Ok(())
     }
+
+    /// The points of `cloud` that pass the filter, motion-compensated into a target frame:
+    /// each point goes through `pose_at(t)` (sensor base at `t` in the target frame) at its own
+    /// firing time, rounded to 1 ms so consecutive points share one pose lookup. `x, y, z,
+    /// intensity` are appended to `out`. The dataset builder and the edge agent both assemble
+    /// the network's merged scan with this.
+    pub fn compensated_points(
+        &self,
+        cloud: &input::DecodedCloud,
+        extrinsic: &Isometry3<f64>,
+        mut pose_at: impl FnMut(u64) -> Isometry3<f64>,
+        out: &mut Vec<[f32; 4]>,
+    ) {
+        let mut cached: Option<(u64, Isometry3<f64>)> = None;
+        for p in &cloud.points {
+            let base = extrinsic * p.position.cast::<f64>();
+            if self.check(&p.position, &base, p.intensity).is_err() {
+                continue;
+            }
+            let dt = if p.time.is_finite() && p.time >= 0.0 {
+                (f64::from(p.time) * 1e3).round() as u64 * 1_000_000
+            } else {
+                0
+            };
+            let tp = cloud.stamp_ns + dt;
+            let pose = match cached {
+                Some((tc, pose)) if tc == tp => pose,
+                _ => {
+                    let pose = pose_at(tp);
+                    cached = Some((tp, pose));
+                    pose
+                }
+            };
+            let q = pose * base;
+            out.push([q.x as f32, q.y as f32, q.z as f32, p.intensity]);
+        }
+    }
 }
 
 /// A camera the semantics step can use: intrinsics, `base` → optical transform and its latest

@@ -40,6 +40,23 @@ enum Command {
         /// X-Racer preset: `cpu` or `paper`.
         #[arg(long, default_value = "cpu")]
         xracer_preset: String,
+        /// The production model's artifact directory (default: `<model.slot_dir>/production`).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// After a replay ends, keep serving the spool to the hub until every segment is
+        /// acknowledged or this many seconds pass.
+        #[arg(long, default_value_t = 0.0)]
+        linger_s: f64,
+    },
+    /// Serves the spool to the hub without sensor input (a parked vehicle) until every segment
+    /// is acknowledged; fails if some are not within the timeout.
+    Upload {
+        /// The configuration file.
+        #[arg(long)]
+        config: PathBuf,
+        /// Give up after this many seconds.
+        #[arg(long, default_value_t = 600.0)]
+        timeout_s: f64,
     },
     /// Lists the spool's segments.
     Spool {
@@ -65,21 +82,48 @@ fn main() -> Result<()> {
             speed,
             drive_id,
             xracer_preset,
-        } => run(config, replay, speed, drive_id, &xracer_preset),
+            model,
+            linger_s,
+        } => run(
+            config,
+            replay.map(|p| (p, speed)),
+            drive_id,
+            &xracer_preset,
+            model,
+            linger_s,
+        ),
+        Command::Upload { config, timeout_s } => upload(config, timeout_s),
         Command::Spool { config } => list_spool(config),
     }
 }
 
+fn seconds(name: &str, s: f64) -> Result<std::time::Duration> {
+    anyhow::ensure!(
+        s.is_finite() && (0.0..=1e7).contains(&s),
+        "{name} {s}: give a number of seconds between 0 and 10^7"
+    );
+    Ok(std::time::Duration::from_secs_f64(s))
+}
+
 fn run(
     config_path: PathBuf,
-    replay: Option<PathBuf>,
-    speed: ReplaySpeed,
+    replay: Option<(PathBuf, ReplaySpeed)>,
     drive_id: Option<String>,
     preset: &str,
+    model: Option<PathBuf>,
+    linger_s: f64,
 ) -> Result<()> {
     let config = EdgeConfig::load(&config_path)?;
+    let linger = seconds("--linger-s", linger_s)?;
+    if let Some(m) = &model {
+        anyhow::ensure!(
+            m.is_dir(),
+            "--model {}: no such directory; give a model artifact written by rr-train",
+            m.display()
+        );
+    }
     let input = match (replay, config.sensors.source) {
-        (Some(path), _) => {
+        (Some((path, speed)), _) => {
             anyhow::ensure!(
                 path.is_file(),
                 "--replay {}: no such file; give a recording made by rr-sim record",
@@ -105,6 +149,44 @@ fn run(
     );
     let xracer_config = xracer::XRacerConfig::preset(preset)
         .with_context(|| format!("--xracer-preset {preset}"))?;
+    let options = agent::RunOptions {
+        drive_id: drive,
+        xracer: xracer_config,
+        model_dir: model,
+        linger,
+    };
+    let report = run_agent(config, input, options)?;
+    print_report(&report);
+    Ok(())
+}
+
+fn upload(config_path: PathBuf, timeout_s: f64) -> Result<()> {
+    let config = EdgeConfig::load(&config_path)?;
+    let options = agent::RunOptions {
+        drive_id: "upload".into(),
+        xracer: xracer::XRacerConfig::preset("cpu").context("X-Racer's cpu preset")?,
+        model_dir: None,
+        linger: seconds("--timeout-s", timeout_s)?.max(std::time::Duration::from_millis(1)),
+    };
+    let report = run_agent(config, Input::Idle, options)?;
+    println!(
+        "upload: {} chunks, {} bytes served, {} segments acknowledged, {} pending",
+        report.upload_chunks, report.upload_bytes, report.upload_acks, report.upload_pending
+    );
+    anyhow::ensure!(
+        report.upload_pending == 0,
+        "{} segment(s) were not acknowledged within {timeout_s} s: is the hub reachable ({})?",
+        report.upload_pending,
+        config_path.display()
+    );
+    Ok(())
+}
+
+fn run_agent(
+    config: EdgeConfig,
+    input: Input,
+    options: agent::RunOptions,
+) -> Result<agent::RunReport> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -118,8 +200,12 @@ fn run(
             tracing::info!("stopping: finishing the open segment");
             s.store(true, Ordering::Relaxed);
         });
-        agent::run(config, input, &drive, xracer_config, stop).await
+        agent::run(config, input, options, stop).await
     })?;
+    Ok(report)
+}
+
+fn print_report(report: &agent::RunReport) {
     println!(
         "rr-edge: {} messages in {:.1} s; {} X-Racer maps, {} published ({} failed)",
         report.received,
@@ -150,7 +236,40 @@ fn run(
             println!("rejected: {reason}: {n}");
         }
     }
-    Ok(())
+    match &report.model {
+        Some((version, sha)) => {
+            let f = &report.frames;
+            let st = &report.stage_ms;
+            println!(
+                "roadrunner: model {version} ({}), {} maps; frames {} assembled, {} skipped, {} incomplete, {} held pose, {} bad images",
+                &sha[..sha.len().min(12)],
+                report.roadrunner_maps,
+                f.frames,
+                f.skipped,
+                f.incomplete,
+                f.held_pose,
+                f.bad_images
+            );
+            println!(
+                "roadrunner: frame to publish p50 {:.1} ms, p99 {:.1} ms; network {:.1} ms (prepare {:.1}, trunk {:.1}, lift {:.1}, splat {:.1}, lidar {:.1}, decoders {:.1}, median {:.1})",
+                report.latency_p50_ms,
+                report.latency_p99_ms,
+                st.total_ms(),
+                st.prepare_ms,
+                st.trunk_ms,
+                st.lift_ms,
+                st.splat_ms,
+                st.lidar_ms,
+                st.decoders_ms,
+                st.median_ms
+            );
+        }
+        None => println!("roadrunner: no production model"),
+    }
+    println!(
+        "upload: {} chunks, {} bytes served, {} segments acknowledged, {} pending",
+        report.upload_chunks, report.upload_bytes, report.upload_acks, report.upload_pending
+    );
 }
 
 async fn wait_for_signal() {

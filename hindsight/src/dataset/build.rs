@@ -544,31 +544,15 @@ impl Assembler<'_> {
             let Some(extrinsic) = self.drive.extrinsic(&cloud.frame_id) else {
                 continue;
             };
-            let mut cached: Option<(u64, Isometry3<f64>)> = None;
-            for p in &cloud.points {
-                let base = extrinsic * p.position.cast::<f64>();
-                if self.filter.check(&p.position, &base, p.intensity).is_err() {
-                    continue;
-                }
-                // Motion compensation: each point through the pose at its own firing time (to
-                // 1 ms), then into the sample frame.
-                let dt = if p.time.is_finite() && p.time >= 0.0 {
-                    (f64::from(p.time) * 1e3).round() as u64 * 1_000_000
-                } else {
-                    0
-                };
-                let tp = cloud.stamp_ns + dt;
-                let pose = match cached {
-                    Some((tc, pose)) if tc == tp => pose,
-                    _ => {
-                        let pose = to_sample * self.drive.pose_at(tp).unwrap_or(odom_base);
-                        cached = Some((tp, pose));
-                        pose
-                    }
-                };
-                let q = pose * base;
-                points.push([q.x as f32, q.y as f32, q.z as f32, p.intensity]);
-            }
+            // Motion compensation: each point through the pose at its own firing time, then
+            // into the sample frame.
+            let drive = &self.drive;
+            self.filter.compensated_points(
+                cloud,
+                &extrinsic,
+                |tp| to_sample * drive.pose_at(tp).unwrap_or(odom_base),
+                &mut points,
+            );
         }
         if points.is_empty() {
             return Ok(Err(skip::NO_POINTS));

@@ -1,0 +1,177 @@
+//! The agent runs the RoadRunner production model on a replayed drive: frames assembled from
+//! the live stream, maps published on `fleet/<v>/roadrunner/map` with the model's version and
+//! spooled under `/roadrunner/map`, the prediction fed back as the next prior.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::Path;
+use std::process::Command;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use gridmap::recording::{ReadFilter, RecordingReader};
+use prost::Message;
+use roadrunner::artifact::{ModelManifest, TrainingRecord, write_artifact};
+use roadrunner::config::ModelConfig;
+use roadrunner::model::RoadRunnerNet;
+use rr_proto::roadrunner::v1::{MapSet, map_source};
+use zenoh::Wait;
+
+/// An untrained `cpu` model for the 64 x 48 images of `record_small_drive` (random trunk: the
+/// test is about the plumbing, not the maps' quality).
+fn write_model(dir: &Path) -> ModelManifest {
+    let mut cfg = ModelConfig::cpu();
+    cfg.image_width = 64;
+    cfg.image_height = 48;
+    let net = RoadRunnerNet::new(&cfg, None, tch::Device::Cpu).unwrap();
+    let manifest = ModelManifest {
+        format: String::new(),
+        weights_sha256: String::new(),
+        weights_bytes: 0,
+        config: cfg,
+        parameters: net.parameter_counts(),
+        trunk_weights_sha256: "none".into(),
+        calibration: Vec::new(),
+        code_version: "test".into(),
+        created_unix_s: 0,
+        training: TrainingRecord {
+            dataset_snapshot: "none".into(),
+            train_samples: 0,
+            val_samples: 0,
+            ablation: "full".into(),
+            steps: 0,
+            batch_size: 1,
+            max_lr: 0.0,
+            weight_decay: 0.0,
+            seed: 0,
+            duration_s: 0.0,
+            curve: Vec::new(),
+            validation: None,
+        },
+    };
+    write_artifact(dir, &net, manifest).unwrap()
+}
+
+#[test]
+fn the_production_model_maps_every_camera_frame_and_the_maps_carry_its_version() {
+    let dir = tempfile::tempdir().unwrap();
+    let drive = dir.path().join("drive.mcap");
+    rr_tests::record_small_drive(&drive, 11, 4.0).unwrap();
+    let model_dir = dir.path().join("models/production");
+    let manifest = write_model(&model_dir);
+
+    let port = rr_tests::free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut zc = zenoh::Config::default();
+    zc.insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]"))
+        .unwrap();
+    zc.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    let session = zenoh::open(zc).wait().unwrap();
+    let received: Arc<Mutex<Vec<MapSet>>> = Arc::default();
+    let r = received.clone();
+    let _sub = session
+        .declare_subscriber("fleet/veh-rr/roadrunner/map")
+        .callback(move |s| {
+            if let Ok(m) = MapSet::decode(s.payload().to_bytes().as_ref()) {
+                r.lock().unwrap().push(m);
+            }
+        })
+        .wait()
+        .unwrap();
+
+    let spool = dir.path().join("spool");
+    let cfg = dir.path().join("edge.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[vehicle]\nid = \"veh-rr\"\n[zenoh]\nconnect = [\"{endpoint}\"]\n\
+             [spool]\ndir = \"{}\"\nquota_gib = 1.0\nsegment_mib = 64.0\n\
+             [model]\nslot_dir = \"{}\"\n",
+            spool.display(),
+            dir.path().join("models").display()
+        ),
+    )
+    .unwrap();
+    // The model comes from the configuration's production slot (no --model).
+    let out = Command::new(env!("CARGO_BIN_EXE_rr-edge"))
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .arg("--replay")
+        .arg(&drive)
+        .args(["--speed", "realtime", "--drive-id", "rr1"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "rr-edge failed:\n{stdout}\n{stderr}");
+    assert!(stdout.contains("rejected: none"), "{stdout}\n{stderr}");
+    let version = format!("sha-{}", &manifest.weights_sha256[..12]);
+    assert!(stdout.contains(&format!("model {version}")), "{stdout}");
+
+    // Every map the agent made is in the spool, with the model that made it.
+    let mut spooled = Vec::new();
+    for e in std::fs::read_dir(spool.join("segments")).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "mcap") {
+            let r = RecordingReader::open(&p).unwrap();
+            for m in r.read(&ReadFilter::new().topic("/roadrunner/map")) {
+                spooled.push(MapSet::decode(m.unwrap().data.as_slice()).unwrap());
+            }
+        }
+    }
+    let maps_line = stdout
+        .lines()
+        .find(|l| l.starts_with("roadrunner: model"))
+        .unwrap();
+    let made: usize = maps_line
+        .split(", ")
+        .find_map(|p| p.split_once(" maps;").and_then(|(n, _)| n.parse().ok()))
+        .unwrap_or_else(|| panic!("no map count in `{maps_line}`"));
+    assert_eq!(spooled.len(), made, "{maps_line}");
+    // Cameras at 10 Hz for 4 s: the first frames wait for a LiDAR sweep; a real-time replay on
+    // a slow CPU may skip frames, but most run.
+    assert!(made >= 15, "{maps_line}");
+    println!("{stdout}");
+    for (i, m) in spooled.iter().enumerate() {
+        let Some(map_source::Kind::Roadrunner(src)) =
+            m.source.as_ref().and_then(|s| s.kind.clone())
+        else {
+            panic!("map {i} has source {:?}", m.source);
+        };
+        assert_eq!(src.model_version, version);
+        assert_eq!(src.artifact_sha256, manifest.weights_sha256);
+        assert!(!src.shadow);
+        assert_eq!((m.rows, m.cols), (128, 128));
+        let map = gridmap::GridMap::from_map_set(m).unwrap();
+        let trav = map.layer("traversability").unwrap();
+        assert!(trav.iter().all(|v| (0.0..=1.0).contains(v)), "map {i}");
+        assert!(
+            map.layer("elevation")
+                .unwrap()
+                .iter()
+                .all(|v| v.is_finite())
+        );
+    }
+    // Stamps strictly increase and follow the vehicle (the grid is placed at the odometry).
+    for w in spooled.windows(2) {
+        let t = |m: &MapSet| rr_proto::timestamp_to_nanos(m.timestamp.as_ref().unwrap()).unwrap();
+        assert!(t(&w[1]) > t(&w[0]));
+    }
+    let first = spooled.first().unwrap().center.unwrap();
+    let last = spooled.last().unwrap().center.unwrap();
+    assert!(
+        (last.x - first.x).hypot(last.y - first.y) > 2.0,
+        "the map centre did not move: {first:?} -> {last:?}"
+    );
+
+    // And a subscriber outside the agent got them over Zenoh.
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    while received.lock().unwrap().is_empty() && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let got = received.lock().unwrap();
+    assert!(!got.is_empty(), "no map on fleet/veh-rr/roadrunner/map");
+    assert!(got.len() <= made);
+    assert_eq!(got[0].vehicle_id, "veh-rr");
+    assert_eq!(got[0].layers.len(), 2);
+}
