@@ -1,11 +1,18 @@
-//! `rr-hub`, the RoadRunner Fleet hub. Today: the content-addressed segment store that the
-//! segment ingest (pulling finalised spool segments from the vehicles over Zenoh) writes into.
+//! `rr-hub`, the RoadRunner Fleet hub (see `hub/README.md`). Today: the segment ingest, which
+//! pulls finalised spool segments from the vehicles over Zenoh, verifies them and stores them
+//! content-addressed and durably before acknowledging them.
 //!
 //! - [`store`]: the content-addressed segment store, staging and quarantine;
-//! - [`manifest`]: checks of a vehicle's segment manifest.
+//! - [`ingest`]: the Zenoh puller, one task per online vehicle;
+//! - [`manifest`]: checks of a vehicle's segment manifest;
+//! - [`config`]: the hub's settings, shared by its services.
 
+pub mod config;
 mod fsutil;
+pub mod ingest;
 pub mod manifest;
 pub mod store;
 
+pub use config::HubConfig;
+pub use ingest::{Ingest, IngestConfig, IngestError, IngestStats};
 pub use store::{Store, StoreError};
