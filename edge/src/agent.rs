@@ -1014,11 +1014,32 @@ pub async fn run(
     } else {
         linger
     };
+    // Drain: closing the dispatcher's senders ends perception and RoadRunner, whose last maps
+    // still go to the spool; the spool thread lives on through the ack slot's sender.
+    drop(dispatcher);
+    let rr = match rr_handle {
+        Some(h) => Some(
+            tokio::task::spawn_blocking(move || h.join())
+                .await
+                .map_err(|_| AgentError::Thread("roadrunner"))?
+                .map_err(|_| AgentError::Thread("roadrunner"))?,
+        ),
+        None => None,
+    };
+    let perception = tokio::task::spawn_blocking(move || perception_handle.join())
+        .await
+        .map_err(|_| AgentError::Thread("perception"))?
+        .map_err(|_| AgentError::Thread("perception"))?;
     if !linger.is_zero() && !stop.load(Ordering::Relaxed) {
-        // The input ended: finalise the open segment so the hub can take it, then serve until
-        // it has acknowledged everything (or the linger ends, or the agent is stopped).
+        // Nothing more will be written: finalise the open segment so the hub can take it, then
+        // serve until it has acknowledged everything (or the linger ends, or a stop signal).
         let (tx, rx) = tokio::sync::oneshot::channel();
-        if dispatcher.spool_tx.send(SpoolCommand::Finalise(tx)).is_ok() {
+        let sent = ack_slot
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .as_ref()
+            .is_some_and(|t| t.send(SpoolCommand::Finalise(tx)).is_ok());
+        if sent {
             let _ = rx.await;
         }
         let until = Instant::now() + linger;
@@ -1038,21 +1059,6 @@ pub async fn run(
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner)
         .take();
-    // Drain: closing the dispatcher's senders ends perception and RoadRunner, then the spool.
-    drop(dispatcher);
-    let rr = match rr_handle {
-        Some(h) => Some(
-            tokio::task::spawn_blocking(move || h.join())
-                .await
-                .map_err(|_| AgentError::Thread("roadrunner"))?
-                .map_err(|_| AgentError::Thread("roadrunner"))?,
-        ),
-        None => None,
-    };
-    let perception = tokio::task::spawn_blocking(move || perception_handle.join())
-        .await
-        .map_err(|_| AgentError::Thread("perception"))?
-        .map_err(|_| AgentError::Thread("perception"))?;
     let spool_final = tokio::task::spawn_blocking(move || spool_handle.join())
         .await
         .map_err(|_| AgentError::Thread("spool"))?

@@ -103,6 +103,13 @@ impl SpoolError {
     }
 }
 
+/// What a segment file may hold beyond its messages' bytes when compression gains nothing:
+/// header, schemas, channels, chunk headers and indexes, the summary. The open segment counts
+/// against the quota at this upper bound, so the finalised file can never push the spool over.
+const SEGMENT_OVERHEAD_BYTES: u64 = 64 << 10;
+/// Per message: the record header and its message-index entry (about 40 bytes in MCAP).
+const MESSAGE_OVERHEAD_BYTES: u64 = 64;
+
 /// Settings of a [`Spooler`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct SpoolConfig {
@@ -276,6 +283,8 @@ struct OpenStats {
     start_ns: Option<u64>,
     end_ns: u64,
     message_bytes: u64,
+    /// Messages in the segment.
+    messages: u64,
     last_flush_ns: u64,
     bytes_since_flush: u64,
     odometry: Option<(f64, f64)>,
@@ -435,13 +444,19 @@ impl Spooler {
                 self.finalise_open()?;
             }
         }
-        let need = data.len() as u64 + if self.open.is_none() { 4096 } else { 0 };
+        let need = data.len() as u64
+            + MESSAGE_OVERHEAD_BYTES
+            + if self.open.is_none() {
+                SEGMENT_OVERHEAD_BYTES
+            } else {
+                0
+            };
         if !self.make_room(need)? {
             // A full open segment still counts at its uncompressed upper bound; finalising it
             // replaces that by its real size and may be enough.
             if self.open.is_some() {
                 self.finalise_open()?;
-                if !self.make_room(need + 4096)? {
+                if !self.make_room(need + SEGMENT_OVERHEAD_BYTES)? {
                     return Ok(WriteOutcome::Dropped);
                 }
             } else {
@@ -484,6 +499,7 @@ impl Spooler {
         s.start_ns = Some(s.start_ns.map_or(log_time_ns, |t| t.min(log_time_ns)));
         s.end_ns = s.end_ns.max(log_time_ns);
         s.message_bytes += data.len() as u64;
+        s.messages += 1;
         s.bytes_since_flush += data.len() as u64;
         if schema_name == Odometry::full_name() {
             if let Ok(odom) = Odometry::decode(data) {
@@ -592,6 +608,7 @@ impl Spooler {
             open.writer
                 .write_raw(topic, schema, log_time_ns, log_time_ns, data)?;
             open.stats.message_bytes += data.len() as u64;
+            open.stats.messages += 1;
         }
         Ok(())
     }
@@ -619,6 +636,11 @@ impl Spooler {
     /// Finalises the open segment now (the agent calls this on shutdown); no-op without one.
     pub fn finalise_open(&mut self) -> Result<Option<SegmentManifest>, SpoolError> {
         let Some(open) = self.open.take() else {
+            // Nothing open, but a gap may be: its count is saved once a second while it grows,
+            // so save it now or the last second's drops would be missing from the record.
+            if self.state.open_gap.is_some() {
+                self.save_state()?;
+            }
             return Ok(None);
         };
         let OpenSegment {
@@ -772,10 +794,11 @@ impl Spooler {
 
     fn used_bytes(&self) -> u64 {
         let done: u64 = self.finalised.values().map(|s| s.manifest.size_bytes).sum();
-        done + self
-            .open
-            .as_ref()
-            .map_or(0, |o| o.stats.message_bytes + 4096)
+        done + self.open.as_ref().map_or(0, |o| {
+            o.stats.message_bytes
+                + o.stats.messages * MESSAGE_OVERHEAD_BYTES
+                + SEGMENT_OVERHEAD_BYTES
+        })
     }
 
     fn refresh_stats(&mut self) {
@@ -1345,9 +1368,9 @@ mod tests {
             .segments()
             .map(|s| s.manifest.segment_id.clone())
             .collect();
-        // Three full segments and the open one, finalised when the quota ran out (its real size
-        // is below the uncompressed bound it counted at).
-        assert_eq!(ids.len(), 4);
+        // Two full segments and the open one, finalised when the quota ran out (its real size
+        // is below the bound it counted at: uncompressed bytes plus the container's overhead).
+        assert_eq!(ids.len(), 3);
         // Nothing acknowledged: nothing evicted.
         assert_eq!(stats.segments_evicted, 0);
         // The hub acknowledges the oldest; the next write evicts exactly it and resumes.

@@ -10,9 +10,8 @@ use std::time::Duration;
 
 use gridmap::recording::{ReadFilter, RecordingReader};
 use prost::Message;
-use roadrunner::artifact::{ModelManifest, TrainingRecord, write_artifact};
+use roadrunner::artifact::{ModelManifest, write_untrained_artifact};
 use roadrunner::config::ModelConfig;
-use roadrunner::model::RoadRunnerNet;
 use rr_proto::roadrunner::v1::{MapSet, map_source};
 use zenoh::Wait;
 
@@ -22,33 +21,7 @@ fn write_model(dir: &Path) -> ModelManifest {
     let mut cfg = ModelConfig::cpu();
     cfg.image_width = 64;
     cfg.image_height = 48;
-    let net = RoadRunnerNet::new(&cfg, None, tch::Device::Cpu).unwrap();
-    let manifest = ModelManifest {
-        format: String::new(),
-        weights_sha256: String::new(),
-        weights_bytes: 0,
-        config: cfg,
-        parameters: net.parameter_counts(),
-        trunk_weights_sha256: "none".into(),
-        calibration: Vec::new(),
-        code_version: "test".into(),
-        created_unix_s: 0,
-        training: TrainingRecord {
-            dataset_snapshot: "none".into(),
-            train_samples: 0,
-            val_samples: 0,
-            ablation: "full".into(),
-            steps: 0,
-            batch_size: 1,
-            max_lr: 0.0,
-            weight_decay: 0.0,
-            seed: 0,
-            duration_s: 0.0,
-            curve: Vec::new(),
-            validation: None,
-        },
-    };
-    write_artifact(dir, &net, manifest).unwrap()
+    write_untrained_artifact(dir, &cfg, None).unwrap()
 }
 
 #[test]

@@ -212,6 +212,49 @@ pub fn write_artifact(
     Ok(manifest)
 }
 
+/// Writes the artifact of a network that was never trained (random heads; the trunk from
+/// `trunk_weights` when given): for tests and benchmarks of what runs a model (the edge agent,
+/// the hub's rollout), whose timing and plumbing do not depend on the weights' values.
+pub fn write_untrained_artifact(
+    dir: &Path,
+    cfg: &ModelConfig,
+    trunk_weights: Option<&Path>,
+) -> Result<ModelManifest, ArtifactError> {
+    let net = RoadRunnerNet::new(cfg, trunk_weights, Device::Cpu)?;
+    let trunk_weights_sha256 = match trunk_weights {
+        Some(p) => file_sha256(p)?.0,
+        None => "none".into(),
+    };
+    let manifest = ModelManifest {
+        format: String::new(),
+        weights_sha256: String::new(),
+        weights_bytes: 0,
+        config: cfg.clone(),
+        parameters: net.parameter_counts(),
+        trunk_weights_sha256,
+        calibration: Vec::new(),
+        code_version: format!("{} (untrained)", env!("CARGO_PKG_VERSION")),
+        created_unix_s: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs()),
+        training: TrainingRecord {
+            dataset_snapshot: "none".into(),
+            train_samples: 0,
+            val_samples: 0,
+            ablation: "untrained".into(),
+            steps: 0,
+            batch_size: 0,
+            max_lr: 0.0,
+            weight_decay: 0.0,
+            seed: 0,
+            duration_s: 0.0,
+            curve: Vec::new(),
+            validation: None,
+        },
+    };
+    write_artifact(dir, &net, manifest)
+}
+
 /// Reads and checks `dir/manifest.json`.
 pub fn read_manifest(dir: &Path) -> Result<ModelManifest, ArtifactError> {
     let path = dir.join(MANIFEST_FILE);
