@@ -252,7 +252,30 @@ fn check_message(schema: &str, data: &[u8]) -> Result<(), String> {
             })
         }
         s if s == foxglove::CompressedImage::full_name() => {
-            foxglove::CompressedImage::decode(data).map(|_| Ok(()))
+            foxglove::CompressedImage::decode(data).map(|img| {
+                let format = img.format.to_ascii_lowercase();
+                if format.contains("jpeg") || format.contains("jpg") {
+                    // The headers only (cheap): a body that does not decode is caught, and
+                    // counted, when the frame is assembled.
+                    let mut d = jpeg_decoder::Decoder::new(img.data.as_slice());
+                    d.read_info().map_err(|e| {
+                        format!(
+                            "image `{}` ({} bytes, format `{}`) is not a decodable JPEG: {e}",
+                            img.frame_id,
+                            img.data.len(),
+                            img.format
+                        )
+                    })
+                } else if format.contains("png") && !img.data.starts_with(b"\x89PNG\r\n\x1a\n") {
+                    Err(format!(
+                        "image `{}` ({} bytes) says PNG but has no PNG signature",
+                        img.frame_id,
+                        img.data.len()
+                    ))
+                } else {
+                    Ok(())
+                }
+            })
         }
         s if s == foxglove::CameraCalibration::full_name() => {
             foxglove::CameraCalibration::decode(data).map(|_| Ok(()))
@@ -491,7 +514,10 @@ fn perception_thread(
     let mut pending: Option<(u64, usize)> = None;
     let mut lidars: std::collections::BTreeSet<String> = Default::default();
     let mut maps = 0u64;
-    let emit = |xr: &mut XRacer, stamp: u64, maps: &mut u64| match xr.maps(stamp) {
+    // A map is spooled at the log time of the input that completed it: the spool's clock is the
+    // input's (arrival time when live, the recording's when replayed), whatever the sensors'
+    // own stamps say, so segments rotate and span time consistently.
+    let emit = |xr: &mut XRacer, stamp: u64, log_ns: u64, maps: &mut u64| match xr.maps(stamp) {
         Ok(m) => {
             *maps += 1;
             let set = m.to_map_set(&vehicle_id, "rr-edge");
@@ -517,8 +543,8 @@ fn perception_thread(
                 topic: XRACER_MAP_TOPIC.into(),
                 schema_name: pb::MapSet::full_name().into(),
                 message_encoding: gridmap::recording::PROTOBUF_ENCODING.into(),
-                log_time_ns: stamp,
-                publish_time_ns: stamp,
+                log_time_ns: log_ns,
+                publish_time_ns: log_ns,
                 sequence: 0,
                 data: set.encode_to_vec(),
             };
@@ -538,7 +564,7 @@ fn perception_thread(
                     Some((p, _)) => {
                         // A later sweep began before the earlier one was complete.
                         if last_map.is_none_or(|l| p >= l + period_ns * 9 / 10) {
-                            emit(&mut xr, p, &mut maps);
+                            emit(&mut xr, p, m.log_time_ns, &mut maps);
                             last_map = Some(p);
                         }
                         1
@@ -548,7 +574,7 @@ fn perception_thread(
                 pending = Some((stamp, count));
                 if count >= lidars.len() {
                     if last_map.is_none_or(|l| stamp >= l + period_ns * 9 / 10) {
-                        emit(&mut xr, stamp, &mut maps);
+                        emit(&mut xr, stamp, m.log_time_ns, &mut maps);
                         last_map = Some(stamp);
                     }
                     pending = None;
@@ -669,7 +695,16 @@ fn roadrunner_thread(
                 due_since = Some(arrived);
             }
         }
-        let Some(frame) = asm.take_ready(now_log) else {
+        let bad_before = asm.stats().bad_images;
+        let ready = asm.take_ready(now_log);
+        let bad = asm.stats().bad_images - bad_before;
+        if bad > 0 {
+            counters.reject(
+                "undecodable_image",
+                &format!("{bad} camera image(s) of the frame at {now_log} ns do not decode; the frame runs without them"),
+            );
+        }
+        let Some(frame) = ready else {
             continue;
         };
         let arrived = due_since.take().unwrap_or_else(Instant::now);
@@ -695,7 +730,8 @@ fn roadrunner_thread(
             topic: ROADRUNNER_MAP_TOPIC.into(),
             schema_name: pb::MapSet::full_name().into(),
             message_encoding: gridmap::recording::PROTOBUF_ENCODING.into(),
-            log_time_ns: map.timestamp_ns(),
+            // The input's clock (see the X-Racer maps in `perception_thread`).
+            log_time_ns: now_log,
             publish_time_ns: now_log,
             sequence: 0,
             data: set.encode_to_vec(),
@@ -916,6 +952,10 @@ pub async fn run(
         let stats = spool_stats.clone();
         let config = config.clone();
         let stop = stop.clone();
+        let production = model_id
+            .as_ref()
+            .map(|(v, _)| v.clone())
+            .unwrap_or_default();
         tokio::spawn(async move {
             let period = Duration::from_secs_f64(1.0 / config.publish.status_hz);
             let mut last_maps = 0u64;
@@ -925,21 +965,32 @@ pub async fn run(
                 let s = stats.lock().map(|s| *s).unwrap_or_default();
                 let maps = counters.maps_published.load(Ordering::Relaxed);
                 let dt = last.elapsed().as_secs_f64().max(1e-3);
-                let status = pb::VehicleStatus {
-                    vehicle_id: config.vehicle.id.clone(),
-                    timestamp: Some(rr_proto::timestamp_from_nanos(now_ns())),
-                    group: config.vehicle.group.clone(),
-                    spool_segments_pending: s.pending_segments,
-                    spool_bytes_pending: s.pending_bytes,
-                    spool_quota_bytes: quota_bytes,
-                    map_rate_hz: (maps - last_maps) as f64 / dt,
-                    warnings: counters
-                        .reasons()
-                        .iter()
-                        .map(|(k, v)| format!("{k}: {v}"))
-                        .collect(),
-                    ..pb::VehicleStatus::default()
-                };
+                let status =
+                    pb::VehicleStatus {
+                        vehicle_id: config.vehicle.id.clone(),
+                        timestamp: Some(rr_proto::timestamp_from_nanos(now_ns())),
+                        group: config.vehicle.group.clone(),
+                        spool_segments_pending: s.pending_segments,
+                        spool_bytes_pending: s.pending_bytes,
+                        spool_quota_bytes: quota_bytes,
+                        map_rate_hz: (maps - last_maps) as f64 / dt,
+                        production_model: production.clone(),
+                        warnings: counters
+                            .reasons()
+                            .iter()
+                            .map(|(k, v)| format!("{k}: {v}"))
+                            .chain((s.write_errors > 0).then(|| {
+                                format!(
+                                    "spool write errors: {} (data lost, gap recorded)",
+                                    s.write_errors
+                                )
+                            }))
+                            .chain((s.messages_dropped > 0).then(|| {
+                                format!("spool gap: {} messages dropped", s.messages_dropped)
+                            }))
+                            .collect(),
+                        ..pb::VehicleStatus::default()
+                    };
                 last_maps = maps;
                 last = Instant::now();
                 let _ = transport.status.put(status.encode_to_vec()).await;
