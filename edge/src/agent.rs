@@ -333,7 +333,8 @@ impl Dispatcher {
         let for_perception = msg.topic.starts_with("/lidar/")
             || msg.topic.starts_with("/camera/")
             || &*msg.topic == "/odom"
-            || &*msg.topic == "/tf_static";
+            || &*msg.topic == "/tf_static"
+            || &*msg.topic == XRACER_MAP_TOPIC;
         let t = msg.log_time_ns;
         if for_perception {
             if spool && !self.send_spool(SpoolCommand::Message(msg.clone()), t, block) {
@@ -502,13 +503,16 @@ struct PerceptionOutput {
 /// The perception thread: X-Racer over the sensor stream, a map per complete LiDAR sweep at up
 /// to 10 Hz, published and spooled.
 fn perception_thread(
-    mut xr: XRacer,
+    xr: Option<XRacer>,
     rx: Receiver<RecordedMessage>,
     transport: Arc<Transport>,
     spool_tx: SyncSender<SpoolCommand>,
     vehicle_id: String,
     counters: Arc<Counters>,
 ) -> PerceptionOutput {
+    let Some(mut xr) = xr else {
+        return external_xracer(rx, &transport, &counters);
+    };
     let period_ns = 100_000_000u64;
     let mut last_map: Option<u64> = None;
     let mut pending: Option<(u64, usize)> = None;
@@ -553,6 +557,10 @@ fn perception_thread(
         Err(e) => tracing::debug!("no X-Racer map at {stamp}: {e}"),
     };
     for m in rx {
+        if &*m.topic == XRACER_MAP_TOPIC {
+            // Our own X-Racer runs; a map from elsewhere is spooled as it came, not republished.
+            continue;
+        }
         let is_cloud = m.topic.starts_with("/lidar/");
         if is_cloud {
             lidars.insert(m.topic.to_string());
@@ -800,6 +808,59 @@ pub struct RunOptions {
     pub linger: Duration,
 }
 
+/// The perception thread with an external X-Racer (`[xracer] source = "external"`): its maps
+/// arrive on the sensor topic `/xracer/map`, are checked as X-Racer maps and republished on the
+/// vehicle's X-Racer keys (the dispatcher has already spooled them as they came).
+fn external_xracer(
+    rx: Receiver<RecordedMessage>,
+    transport: &Transport,
+    counters: &Counters,
+) -> PerceptionOutput {
+    let mut maps = 0u64;
+    for m in rx {
+        if &*m.topic != XRACER_MAP_TOPIC {
+            continue;
+        }
+        let checked = pb::MapSet::decode(m.data.as_slice())
+            .map_err(|e| e.to_string())
+            .and_then(|set| {
+                xracer::XRacerMaps::from_map_set(&set)
+                    .map(|x| (set, x))
+                    .map_err(|e| e.to_string())
+            });
+        let (set, x) = match checked {
+            Ok(v) => v,
+            Err(e) => {
+                counters.reject(
+                    "malformed",
+                    &format!("on `{XRACER_MAP_TOPIC}` (external X-Racer): {e}"),
+                );
+                continue;
+            }
+        };
+        maps += 1;
+        let compact = pb::MapSet {
+            layers: set
+                .layers
+                .iter()
+                .filter(|l| COMPACT_LAYERS.contains(&l.name.as_str()))
+                .cloned()
+                .collect(),
+            ..set.clone()
+        };
+        publish_maps(
+            &transport.xracer,
+            &compact,
+            || x.map.to_grid(xracer::ODOM_FRAME).encode_to_vec(),
+            counters,
+        );
+    }
+    PerceptionOutput {
+        maps,
+        stats: xracer::InputStats::default(),
+    }
+}
+
 /// Runs the agent until the input ends (replay) or `stop` is set; returns what it did.
 pub async fn run(
     config: EdgeConfig,
@@ -821,7 +882,12 @@ pub async fn run(
             spool_open.recovered.len()
         );
     }
-    let xr = XRacer::new(xracer_config.clone()).map_err(|e| AgentError::XRacer(e.to_string()))?;
+    let xr = match config.xracer.source {
+        crate::config::XRacerSource::Internal => Some(
+            XRacer::new(xracer_config.clone()).map_err(|e| AgentError::XRacer(e.to_string()))?,
+        ),
+        crate::config::XRacerSource::External => None,
+    };
     let counters = Arc::new(Counters::default());
     // No model is no reason to stop: X-Racer still maps and the spool still records, and the
     // hub can install one. Loading happens before the transport so a slow load delays no map.

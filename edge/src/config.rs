@@ -58,6 +58,30 @@ pub struct EdgeConfig {
     /// What is published.
     #[serde(default)]
     pub publish: PublishSection,
+    /// The geometric reference stack.
+    #[serde(default)]
+    pub xracer: XRacerSection,
+}
+
+/// Where X-Racer's maps come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum XRacerSource {
+    /// The agent runs X-Racer itself on the LiDAR scans.
+    #[default]
+    Internal,
+    /// An X-Racer running elsewhere on the vehicle publishes `roadrunner.v1.MapSet` on the
+    /// sensor topic `/xracer/map`; the agent checks, republishes and spools it.
+    External,
+}
+
+/// `[xracer]`.
+#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct XRacerSection {
+    /// `internal` or `external`.
+    #[serde(default)]
+    pub source: XRacerSource,
 }
 
 /// `[vehicle]`.
@@ -358,6 +382,15 @@ slot_dir = "/tmp/models"
         assert_eq!(m.zenoh.mode, ZenohMode::Peer);
         assert_eq!(m.sensors.source, SensorSource::Zenoh);
         assert!(m.publish.compact && m.publish.foxglove);
+        assert_eq!(m.xracer.source, XRacerSource::Internal);
+        let ext = format!("{MINIMAL}[xracer]\nsource = \"external\"\n");
+        let e = EdgeConfig::parse(&ext, Path::new("m.toml")).unwrap();
+        assert_eq!(e.xracer.source, XRacerSource::External);
+        let bad = format!("{MINIMAL}[xracer]\nsource = \"outside\"\n");
+        let err = EdgeConfig::parse(&bad, Path::new("m.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("outside"), "{err}");
         let spool = m.spool_config("d1");
         assert_eq!(spool.quota_bytes, 20 << 30);
         assert_eq!(spool.max_segment_bytes, 256 << 20);
