@@ -233,6 +233,8 @@ struct Dispatcher {
     exclude: Vec<String>,
     /// Spool queue overflow not yet reported to the spool: (first, last, count).
     spool_overflow: Mutex<Option<(u64, u64, u64)>>,
+    /// The configured sensors' topics and when each last delivered a message.
+    last_seen: Arc<Mutex<Vec<(String, Option<Instant>)>>>,
 }
 
 /// The sensor message types the agent knows how to check, and the check.
@@ -304,6 +306,11 @@ impl Dispatcher {
     /// drops the message and counts it (live input).
     fn dispatch(&self, msg: RecordedMessage, block: bool) -> bool {
         self.counters.received.fetch_add(1, Ordering::Relaxed);
+        if let Ok(mut seen) = self.last_seen.lock()
+            && let Some(e) = seen.iter_mut().find(|(t, _)| *t == *msg.topic)
+        {
+            e.1 = Some(Instant::now());
+        }
         if msg.data.len() as u64 > self.max_bytes {
             self.counters.reject(
                 "oversize",
@@ -507,7 +514,7 @@ fn perception_thread(
     rx: Receiver<RecordedMessage>,
     transport: Arc<Transport>,
     spool_tx: SyncSender<SpoolCommand>,
-    vehicle_id: String,
+    (vehicle_id, layout_lidars): (String, usize),
     counters: Arc<Counters>,
 ) -> PerceptionOutput {
     let Some(mut xr) = xr else {
@@ -580,7 +587,14 @@ fn perception_thread(
                     None => 1,
                 };
                 pending = Some((stamp, count));
-                if count >= lidars.len() {
+                // A sweep is complete when every LiDAR of the layout (or, without one, every
+                // LiDAR seen so far) has delivered it.
+                let expected = if layout_lidars > 0 {
+                    layout_lidars
+                } else {
+                    lidars.len()
+                };
+                if count >= expected {
                     if last_map.is_none_or(|l| stamp >= l + period_ns * 9 / 10) {
                         emit(&mut xr, stamp, m.log_time_ns, &mut maps);
                         last_map = Some(stamp);
@@ -889,6 +903,22 @@ pub async fn run(
         crate::config::XRacerSource::External => None,
     };
     let counters = Arc::new(Counters::default());
+    let last_seen: Arc<Mutex<Vec<(String, Option<Instant>)>>> = Arc::new(Mutex::new(
+        config
+            .sensors
+            .cameras
+            .iter()
+            .map(|c| format!("/camera/{c}/image"))
+            .chain(
+                config
+                    .sensors
+                    .lidars
+                    .iter()
+                    .map(|l| format!("/lidar/{l}/points")),
+            )
+            .map(|t| (t, None))
+            .collect(),
+    ));
     // No model is no reason to stop: X-Racer still maps and the spool still records, and the
     // hub can install one. Loading happens before the transport so a slow load delays no map.
     let model = if input == Input::Idle {
@@ -900,8 +930,28 @@ pub async fn run(
             let device = config.model.device.clone();
             match tokio::task::spawn_blocking(move || load_model(&d, &device)).await {
                 Ok(Ok(m)) => {
-                    tracing::info!(version = %m.version, "production model loaded from {}", dir.display());
-                    Some(m)
+                    let layout = &config.sensors.cameras;
+                    let missing: Vec<&String> = m
+                        .predictor
+                        .manifest()
+                        .config
+                        .cameras
+                        .iter()
+                        .filter(|c| !layout.is_empty() && !layout.contains(c))
+                        .collect();
+                    if missing.is_empty() {
+                        tracing::info!(version = %m.version, "production model loaded from {}", dir.display());
+                        Some(m)
+                    } else {
+                        counters.reject(
+                            "model_load",
+                            &format!(
+                                "{}: the model needs camera(s) {missing:?}, which sensors.cameras ({layout:?}) does not have; running X-Racer only",
+                                dir.display()
+                            ),
+                        );
+                        None
+                    }
                 }
                 Ok(Err(e)) => {
                     counters.reject(
@@ -996,10 +1046,10 @@ pub async fn run(
         let transport = transport.clone();
         let spool_tx = spool_tx.clone();
         let counters = counters.clone();
-        let vehicle = config.vehicle.id.clone();
+        let ids = (config.vehicle.id.clone(), config.sensors.lidars.len());
         std::thread::Builder::new()
             .name("perception".into())
-            .spawn(move || perception_thread(xr, perc_rx, transport, spool_tx, vehicle, counters))
+            .spawn(move || perception_thread(xr, perc_rx, transport, spool_tx, ids, counters))
             .map_err(|_| AgentError::Thread("perception"))?
     };
     let dispatcher = Arc::new(Dispatcher {
@@ -1010,6 +1060,7 @@ pub async fn run(
         max_bytes: config.sensors.max_message_bytes,
         exclude: config.sensors.spool_exclude_prefixes.clone(),
         spool_overflow: Mutex::new(None),
+        last_seen: last_seen.clone(),
     });
 
     let status_task = {
@@ -1022,6 +1073,8 @@ pub async fn run(
             .as_ref()
             .map(|(v, _)| v.clone())
             .unwrap_or_default();
+        let last_seen = last_seen.clone();
+        let idle = input == Input::Idle;
         tokio::spawn(async move {
             let period = Duration::from_secs_f64(1.0 / config.publish.status_hz);
             let mut last_maps = 0u64;
@@ -1054,6 +1107,7 @@ pub async fn run(
                             .chain((s.messages_dropped > 0).then(|| {
                                 format!("spool gap: {} messages dropped", s.messages_dropped)
                             }))
+                            .chain(silent_sensors(&last_seen, started, idle))
                             .collect(),
                         ..pb::VehicleStatus::default()
                     };
@@ -1207,6 +1261,27 @@ pub async fn run(
         xracer_stats: perception.stats,
         wall_s: started.elapsed().as_secs_f64(),
     })
+}
+
+/// Warnings for configured sensors that have been silent for over a second (or never spoke,
+/// once the agent has run for a second); none for an agent without sensor input.
+fn silent_sensors(
+    last_seen: &Mutex<Vec<(String, Option<Instant>)>>,
+    started: Instant,
+    idle: bool,
+) -> Vec<String> {
+    if idle {
+        return Vec::new();
+    }
+    let Ok(seen) = last_seen.lock() else {
+        return Vec::new();
+    };
+    seen.iter()
+        .filter_map(|(topic, t)| {
+            let age = t.unwrap_or(started).elapsed().as_secs_f64();
+            (age > 1.0).then(|| format!("sensor silent: {topic} for {age:.1} s"))
+        })
+        .collect()
 }
 
 /// The `q` quantile (nearest rank) of `values`; 0 when empty.

@@ -156,6 +156,12 @@ pub struct SensorsSection {
     /// Topics not spooled, by prefix (e.g. the simulator's `/truth/`).
     #[serde(default)]
     pub spool_exclude_prefixes: Vec<String>,
+    /// The vehicle's cameras (`/camera/<name>/image`); empty: taken from the stream.
+    #[serde(default)]
+    pub cameras: Vec<String>,
+    /// The vehicle's LiDARs (`/lidar/<name>/points`); empty: taken from the stream.
+    #[serde(default)]
+    pub lidars: Vec<String>,
 }
 
 fn default_max_message() -> u64 {
@@ -168,6 +174,8 @@ impl Default for SensorsSection {
             source: SensorSource::default(),
             max_message_bytes: default_max_message(),
             spool_exclude_prefixes: Vec::new(),
+            cameras: Vec::new(),
+            lidars: Vec::new(),
         }
     }
 }
@@ -321,6 +329,17 @@ impl EdgeConfig {
                 ),
             ));
         }
+        for (field, names) in [
+            ("sensors.cameras", &self.sensors.cameras),
+            ("sensors.lidars", &self.sensors.lidars),
+        ] {
+            if let Some(bad) = names.iter().find(|n| !crate::keys::valid_id(n)) {
+                return Err(invalid(
+                    field,
+                    format!("`{bad}` must be 1-64 characters of [A-Za-z0-9_-]"),
+                ));
+            }
+        }
         if !matches!(self.model.device.as_str(), "cpu" | "cuda") {
             return Err(invalid(
                 "model.device",
@@ -383,6 +402,18 @@ slot_dir = "/tmp/models"
         assert_eq!(m.sensors.source, SensorSource::Zenoh);
         assert!(m.publish.compact && m.publish.foxglove);
         assert_eq!(m.xracer.source, XRacerSource::Internal);
+        assert!(m.sensors.cameras.is_empty() && m.sensors.lidars.is_empty());
+        let bad_layout = MINIMAL.replace(
+            "[model]",
+            "[sensors]\ncameras = [\"camera/front\"]\n[model]",
+        );
+        let err = EdgeConfig::parse(&bad_layout, Path::new("m.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("sensors.cameras") && err.contains("camera/front"),
+            "{err}"
+        );
         let ext = format!("{MINIMAL}[xracer]\nsource = \"external\"\n");
         let e = EdgeConfig::parse(&ext, Path::new("m.toml")).unwrap();
         assert_eq!(e.xracer.source, XRacerSource::External);

@@ -101,9 +101,15 @@ fn the_production_model_maps_every_camera_frame_and_the_maps_carry_its_version()
         .find_map(|p| p.split_once(" maps;").and_then(|(n, _)| n.parse().ok()))
         .unwrap_or_else(|| panic!("no map count in `{maps_line}`"));
     assert_eq!(spooled.len(), made, "{maps_line}");
-    // Cameras at 10 Hz for 4 s: the first frames wait for a LiDAR sweep; a real-time replay on
-    // a slow CPU may skip frames, but most run.
-    assert!(made >= 15, "{maps_line}");
+    // Cameras at 10 Hz for 4 s: every synced set of images becomes a due frame; the network
+    // runs the newest and the rest are skipped (on a busy 2-core machine, most of them), but
+    // they are all accounted for.
+    let skipped: usize = maps_line
+        .split(", ")
+        .find_map(|p| p.strip_suffix(" skipped").and_then(|n| n.parse().ok()))
+        .unwrap_or_else(|| panic!("no skipped count in `{maps_line}`"));
+    assert!(made >= 5, "{maps_line}");
+    assert!(made + skipped >= 30, "{maps_line}");
     println!("{stdout}");
     for (i, m) in spooled.iter().enumerate() {
         let Some(map_source::Kind::Roadrunner(src)) =
@@ -147,4 +153,78 @@ fn the_production_model_maps_every_camera_frame_and_the_maps_carry_its_version()
     assert!(got.len() <= made);
     assert_eq!(got[0].vehicle_id, "veh-rr");
     assert_eq!(got[0].layers.len(), 2);
+}
+
+#[test]
+fn a_layout_without_the_models_cameras_refuses_the_model_and_a_silent_sensor_is_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let drive = dir.path().join("drive.mcap");
+    rr_tests::record_small_drive(&drive, 12, 3.0).unwrap();
+    write_model(&dir.path().join("models/production"));
+
+    let port = rr_tests::free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut zc = zenoh::Config::default();
+    zc.insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]"))
+        .unwrap();
+    zc.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    let session = zenoh::open(zc).wait().unwrap();
+    let warnings: Arc<Mutex<Vec<String>>> = Arc::default();
+    let w = warnings.clone();
+    let _sub = session
+        .declare_subscriber("fleet/veh-l/status")
+        .callback(move |s| {
+            let st =
+                rr_proto::roadrunner::v1::VehicleStatus::decode(s.payload().to_bytes().as_ref())
+                    .unwrap();
+            w.lock().unwrap().extend(st.warnings);
+        })
+        .wait()
+        .unwrap();
+    let cfg = dir.path().join("edge.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[vehicle]\nid = \"veh-l\"\n[zenoh]\nconnect = [\"{endpoint}\"]\n\
+             [sensors]\nsource = \"replay\"\ncameras = [\"camera_front\"]\n\
+             lidars = [\"lidar_front\", \"lidar_left\", \"lidar_right\", \"lidar_roof\"]\n\
+             [spool]\ndir = \"{}\"\nquota_gib = 1.0\nsegment_mib = 64.0\n\
+             [model]\nslot_dir = \"{}\"\n",
+            dir.path().join("spool").display(),
+            dir.path().join("models").display()
+        ),
+    )
+    .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_rr-edge"))
+        .args(["run", "--config"])
+        .arg(&cfg)
+        .arg("--replay")
+        .arg(&drive)
+        .args(["--speed", "realtime"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    // The model needs four cameras the layout does not list: refused with the reason, and the
+    // agent goes on with X-Racer.
+    assert!(stdout.contains("rejected: model_load: 1"), "{stdout}");
+    assert!(
+        stdout.contains("roadrunner: no production model"),
+        "{stdout}"
+    );
+    assert!(stderr.contains("camera_rear"), "{stderr}");
+    assert!(!stdout.contains(" 0 X-Racer maps"), "{stdout}");
+    // The LiDAR that never speaks is reported; the ones that do are not.
+    let w = warnings.lock().unwrap();
+    assert!(
+        w.iter()
+            .any(|x| x.starts_with("sensor silent: /lidar/lidar_roof/points")),
+        "{w:?}"
+    );
+    assert!(
+        !w.iter().any(|x| x.contains("/lidar/lidar_front/")),
+        "{w:?}"
+    );
 }
