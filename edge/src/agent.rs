@@ -234,8 +234,11 @@ struct Dispatcher {
     /// Spool queue overflow not yet reported to the spool: (first, last, count).
     spool_overflow: Mutex<Option<(u64, u64, u64)>>,
     /// The configured sensors' topics and when each last delivered a message.
-    last_seen: Arc<Mutex<Vec<(String, Option<Instant>)>>>,
+    last_seen: Arc<LastSeen>,
 }
+
+/// The configured sensors' topics, each with when it last delivered a message.
+type LastSeen = Mutex<Vec<(String, Option<Instant>)>>;
 
 /// The sensor message types the agent knows how to check, and the check.
 fn check_message(schema: &str, data: &[u8]) -> Result<(), String> {
@@ -903,7 +906,7 @@ pub async fn run(
         crate::config::XRacerSource::External => None,
     };
     let counters = Arc::new(Counters::default());
-    let last_seen: Arc<Mutex<Vec<(String, Option<Instant>)>>> = Arc::new(Mutex::new(
+    let last_seen: Arc<LastSeen> = Arc::new(Mutex::new(
         config
             .sensors
             .cameras
@@ -1265,11 +1268,7 @@ pub async fn run(
 
 /// Warnings for configured sensors that have been silent for over a second (or never spoke,
 /// once the agent has run for a second); none for an agent without sensor input.
-fn silent_sensors(
-    last_seen: &Mutex<Vec<(String, Option<Instant>)>>,
-    started: Instant,
-    idle: bool,
-) -> Vec<String> {
+fn silent_sensors(last_seen: &LastSeen, started: Instant, idle: bool) -> Vec<String> {
     if idle {
         return Vec::new();
     }
