@@ -480,6 +480,21 @@ fn spool_thread(
     spool.stats()
 }
 
+/// The compact form of an X-Racer map set: what a planner needs, elevation (cm, i16) and
+/// traversability (u8), 3 bytes a cell (48 KiB at the cpu preset: one Zenoh message without
+/// fragmentation). The spool keeps every layer.
+fn compact_map_set(set: &pb::MapSet) -> pb::MapSet {
+    pb::MapSet {
+        layers: set
+            .layers
+            .iter()
+            .filter(|l| COMPACT_LAYERS.contains(&l.name.as_str()))
+            .cloned()
+            .collect(),
+        ..set.clone()
+    }
+}
+
 /// Encoded maps for both publishers of a stack.
 fn publish_maps(
     pubs: &MapPublishers,
@@ -535,21 +550,9 @@ fn perception_thread(
         Ok(m) => {
             *maps += 1;
             let set = m.to_map_set(&vehicle_id, "rr-edge");
-            // The compact map carries what a planner needs, elevation (cm, i16) and
-            // traversability (u8): 3 bytes a cell, 48 KiB at the cpu preset, one Zenoh message
-            // without fragmentation. The spool keeps every layer.
-            let compact = pb::MapSet {
-                layers: set
-                    .layers
-                    .iter()
-                    .filter(|l| COMPACT_LAYERS.contains(&l.name.as_str()))
-                    .cloned()
-                    .collect(),
-                ..set.clone()
-            };
             publish_maps(
                 &transport.xracer,
-                &compact,
+                &compact_map_set(&set),
                 || m.map.to_grid(xracer::ODOM_FRAME).encode_to_vec(),
                 &counters,
             );
@@ -856,18 +859,9 @@ fn external_xracer(
             }
         };
         maps += 1;
-        let compact = pb::MapSet {
-            layers: set
-                .layers
-                .iter()
-                .filter(|l| COMPACT_LAYERS.contains(&l.name.as_str()))
-                .cloned()
-                .collect(),
-            ..set.clone()
-        };
         publish_maps(
             &transport.xracer,
-            &compact,
+            &compact_map_set(&set),
             || x.map.to_grid(xracer::ODOM_FRAME).encode_to_vec(),
             counters,
         );

@@ -193,6 +193,30 @@ pub async fn put(publisher: &Publisher<'static>, bytes: Vec<u8>) -> Result<(), T
         .map_err(zerr(format!("publish on `{key}`")))
 }
 
+/// Resolves on SIGINT or SIGTERM (Ctrl-C only where there is no SIGTERM): how the agent and
+/// the hub learn that systemd, Kubernetes or an operator wants them to stop cleanly.
+pub async fn termination_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {

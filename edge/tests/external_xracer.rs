@@ -77,14 +77,7 @@ fn an_external_x_racer_is_republished_and_spooled_as_it_came() {
     let expected = xracer_maps(&input);
     assert!(expected.len() >= 10, "{} maps", expected.len());
 
-    let port = rr_tests::free_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut zc = zenoh::Config::default();
-    zc.insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]"))
-        .unwrap();
-    zc.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    let session = zenoh::open(zc).wait().unwrap();
+    let (session, endpoint) = rr_tests::listening_session();
     let got: Arc<Mutex<Vec<MapSet>>> = Arc::default();
     let g = got.clone();
     let _sub = session

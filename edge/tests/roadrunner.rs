@@ -32,14 +32,7 @@ fn the_production_model_maps_every_camera_frame_and_the_maps_carry_its_version()
     let model_dir = dir.path().join("models/production");
     let manifest = write_model(&model_dir);
 
-    let port = rr_tests::free_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut zc = zenoh::Config::default();
-    zc.insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]"))
-        .unwrap();
-    zc.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    let session = zenoh::open(zc).wait().unwrap();
+    let (session, endpoint) = rr_tests::listening_session();
     let received: Arc<Mutex<Vec<MapSet>>> = Arc::default();
     let r = received.clone();
     let _sub = session
@@ -162,14 +155,7 @@ fn a_layout_without_the_models_cameras_refuses_the_model_and_a_silent_sensor_is_
     rr_tests::record_small_drive(&drive, 12, 3.0).unwrap();
     write_model(&dir.path().join("models/production"));
 
-    let port = rr_tests::free_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut zc = zenoh::Config::default();
-    zc.insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]"))
-        .unwrap();
-    zc.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    let session = zenoh::open(zc).wait().unwrap();
+    let (session, endpoint) = rr_tests::listening_session();
     let warnings: Arc<Mutex<Vec<String>>> = Arc::default();
     let w = warnings.clone();
     let _sub = session

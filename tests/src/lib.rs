@@ -35,6 +35,27 @@ pub fn free_port() -> u16 {
         .unwrap_or(0)
 }
 
+/// A Zenoh session listening on a free localhost port (multicast scouting off, so tests never
+/// meet each other), and its endpoint for the processes under test to connect to.
+pub fn listening_session() -> (zenoh::Session, String) {
+    use zenoh::Wait;
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let mut config = zenoh::Config::default();
+    let listen = format!("[\"{endpoint}\"]");
+    for (key, value) in [
+        ("listen/endpoints", listen.as_str()),
+        ("scouting/multicast/enabled", "false"),
+    ] {
+        if let Err(e) = config.insert_json5(key, value) {
+            panic!("zenoh configuration {key} = {value}: {e}");
+        }
+    }
+    match zenoh::open(config).wait() {
+        Ok(s) => (s, endpoint),
+        Err(e) => panic!("cannot open a Zenoh session listening on {endpoint}: {e}"),
+    }
+}
+
 /// Records a short simulated drive (the `cpu` preset with 64 x 48 camera images, which keeps it
 /// to seconds) in oak savanna world `seed`.
 pub fn record_small_drive(path: &Path, seed: u64, seconds: f64) -> Result<(), String> {

@@ -14,7 +14,7 @@ use gridmap::recording::RecordingReader;
 use prost::Message;
 use rr_proto::foxglove;
 use rr_proto::roadrunner::v1::{SegmentManifest, VehicleStatus};
-use rr_tests::{free_port, workspace_binary};
+use rr_tests::workspace_binary;
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 
@@ -37,14 +37,7 @@ fn bad_sensor_messages_and_an_unusable_spool_are_counted_and_the_maps_keep_comin
     let dir = tempfile::tempdir().unwrap();
     let drive = dir.path().join("drive.mcap");
     rr_tests::record_small_drive(&drive, 31, 8.0).unwrap();
-    let port = free_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut zc = zenoh::Config::default();
-    zc.insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]"))
-        .unwrap();
-    zc.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    let session = zenoh::open(zc).wait().unwrap();
+    let (session, endpoint) = rr_tests::listening_session();
 
     // What the agent publishes, with the time it arrived.
     let maps: Arc<Mutex<Vec<Instant>>> = Arc::default();

@@ -196,7 +196,7 @@ fn run_agent(
     let report = runtime.block_on(async {
         let s = stop.clone();
         tokio::spawn(async move {
-            wait_for_signal().await;
+            edge::transport::termination_signal().await;
             tracing::info!("stopping: finishing the open segment");
             s.store(true, Ordering::Relaxed);
         });
@@ -270,28 +270,6 @@ fn print_report(report: &agent::RunReport) {
         "upload: {} chunks, {} bytes served, {} segments acknowledged, {} pending",
         report.upload_chunks, report.upload_bytes, report.upload_acks, report.upload_pending
     );
-}
-
-async fn wait_for_signal() {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {}
-                    _ = term.recv() => {}
-                }
-            }
-            Err(_) => {
-                let _ = tokio::signal::ctrl_c().await;
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
-    }
 }
 
 fn list_spool(config_path: PathBuf) -> Result<()> {

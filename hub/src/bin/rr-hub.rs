@@ -149,7 +149,7 @@ fn serve(config: HubConfig) -> Result<()> {
         let ingest = Ingest::new(session.clone(), store, config.ingest.clone())?;
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
-            wait_for_signal().await;
+            edge::transport::termination_signal().await;
             tracing::info!("stopping: finishing the current steps");
             let _ = stop_tx.send(true);
         });
@@ -172,28 +172,6 @@ fn serve(config: HubConfig) -> Result<()> {
         stats.vehicles_refused
     );
     Ok(())
-}
-
-async fn wait_for_signal() {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {}
-                    _ = term.recv() => {}
-                }
-            }
-            Err(_) => {
-                let _ = tokio::signal::ctrl_c().await;
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
-    }
 }
 
 fn ls(data: &std::path::Path, json: bool) -> Result<()> {
