@@ -193,6 +193,18 @@ pub async fn put(publisher: &Publisher<'static>, bytes: Vec<u8>) -> Result<(), T
         .map_err(zerr(format!("publish on `{key}`")))
 }
 
+/// Logs to stderr through `tracing` (`RUST_LOG`, default `info,zenoh=warn`: Zenoh's own chatter
+/// only when it matters), as the fleet's long-running processes (`rr-edge`, `rr-hub`) do.
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
+
 /// Resolves on SIGINT or SIGTERM (Ctrl-C only where there is no SIGTERM): how the agent and
 /// the hub learn that systemd, Kubernetes or an operator wants them to stop cleanly.
 pub async fn termination_signal() {

@@ -6,13 +6,11 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use gridmap::recording::{ReadFilter, RecordingReader};
 use prost::Message;
 use rr_proto::roadrunner::v1::MapSet;
-use zenoh::Wait;
 
 fn config(dir: &Path, name: &str, extra: &str, connect: &str) -> PathBuf {
     let cfg = dir.join(format!("{name}.toml"));
@@ -78,17 +76,7 @@ fn an_external_x_racer_is_republished_and_spooled_as_it_came() {
     assert!(expected.len() >= 10, "{} maps", expected.len());
 
     let (session, endpoint) = rr_tests::listening_session();
-    let got: Arc<Mutex<Vec<MapSet>>> = Arc::default();
-    let g = got.clone();
-    let _sub = session
-        .declare_subscriber("fleet/veh-x/xracer/map")
-        .callback(move |s| {
-            g.lock()
-                .unwrap()
-                .push(MapSet::decode(s.payload().to_bytes().as_ref()).unwrap());
-        })
-        .wait()
-        .unwrap();
+    let (_sub, got) = rr_tests::collect::<MapSet>(&session, "fleet/veh-x/xracer/map");
 
     let external = config(
         dir.path(),

@@ -5,7 +5,6 @@
 
 use std::path::Path;
 use std::process::Command;
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use gridmap::recording::{ReadFilter, RecordingReader};
@@ -13,7 +12,6 @@ use prost::Message;
 use roadrunner::artifact::{ModelManifest, write_untrained_artifact};
 use roadrunner::config::ModelConfig;
 use rr_proto::roadrunner::v1::{MapSet, map_source};
-use zenoh::Wait;
 
 /// An untrained `cpu` model for the 64 x 48 images of `record_small_drive` (random trunk: the
 /// test is about the plumbing, not the maps' quality).
@@ -33,17 +31,7 @@ fn the_production_model_maps_every_camera_frame_and_the_maps_carry_its_version()
     let manifest = write_model(&model_dir);
 
     let (session, endpoint) = rr_tests::listening_session();
-    let received: Arc<Mutex<Vec<MapSet>>> = Arc::default();
-    let r = received.clone();
-    let _sub = session
-        .declare_subscriber("fleet/veh-rr/roadrunner/map")
-        .callback(move |s| {
-            if let Ok(m) = MapSet::decode(s.payload().to_bytes().as_ref()) {
-                r.lock().unwrap().push(m);
-            }
-        })
-        .wait()
-        .unwrap();
+    let (_sub, received) = rr_tests::collect::<MapSet>(&session, "fleet/veh-rr/roadrunner/map");
 
     let spool = dir.path().join("spool");
     let cfg = dir.path().join("edge.toml");
@@ -156,18 +144,10 @@ fn a_layout_without_the_models_cameras_refuses_the_model_and_a_silent_sensor_is_
     write_model(&dir.path().join("models/production"));
 
     let (session, endpoint) = rr_tests::listening_session();
-    let warnings: Arc<Mutex<Vec<String>>> = Arc::default();
-    let w = warnings.clone();
-    let _sub = session
-        .declare_subscriber("fleet/veh-l/status")
-        .callback(move |s| {
-            let st =
-                rr_proto::roadrunner::v1::VehicleStatus::decode(s.payload().to_bytes().as_ref())
-                    .unwrap();
-            w.lock().unwrap().extend(st.warnings);
-        })
-        .wait()
-        .unwrap();
+    let (_sub, statuses) = rr_tests::collect::<rr_proto::roadrunner::v1::VehicleStatus>(
+        &session,
+        "fleet/veh-l/status",
+    );
     let cfg = dir.path().join("edge.toml");
     std::fs::write(
         &cfg,
@@ -203,7 +183,12 @@ fn a_layout_without_the_models_cameras_refuses_the_model_and_a_silent_sensor_is_
     assert!(stderr.contains("camera_rear"), "{stderr}");
     assert!(!stdout.contains(" 0 X-Racer maps"), "{stdout}");
     // The LiDAR that never speaks is reported; the ones that do are not.
-    let w = warnings.lock().unwrap();
+    let w: Vec<String> = statuses
+        .lock()
+        .unwrap()
+        .iter()
+        .flat_map(|s| s.warnings.clone())
+        .collect();
     assert!(
         w.iter()
             .any(|x| x.starts_with("sensor silent: /lidar/lidar_roof/points")),

@@ -1,6 +1,7 @@
 //! Multi-process end-to-end tests live in `tests/`; this library holds what they share.
 
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 /// The workspace's `.venv/bin/python` (made by `make test` / `make setup`).
 pub fn venv_python() -> PathBuf {
@@ -53,6 +54,31 @@ pub fn listening_session() -> (zenoh::Session, String) {
     match zenoh::open(config).wait() {
         Ok(s) => (s, endpoint),
         Err(e) => panic!("cannot open a Zenoh session listening on {endpoint}: {e}"),
+    }
+}
+
+/// Every message published on `key` while the returned subscriber lives, decoded as `M`
+/// (payloads that do not decode are left out; the tests compare counts and contents).
+pub fn collect<M: prost::Message + Default + Send + 'static>(
+    session: &zenoh::Session,
+    key: &str,
+) -> (zenoh::pubsub::Subscriber<()>, Arc<Mutex<Vec<M>>>) {
+    use zenoh::Wait;
+    let got: Arc<Mutex<Vec<M>>> = Arc::default();
+    let sink = got.clone();
+    let sub = session
+        .declare_subscriber(key.to_string())
+        .callback(move |s| {
+            if let Ok(m) = M::decode(s.payload().to_bytes().as_ref()) {
+                sink.lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+                    .push(m);
+            }
+        })
+        .wait();
+    match sub {
+        Ok(sub) => (sub, got),
+        Err(e) => panic!("cannot subscribe to {key}: {e}"),
     }
 }
 

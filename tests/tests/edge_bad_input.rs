@@ -47,17 +47,8 @@ fn bad_sensor_messages_and_an_unusable_spool_are_counted_and_the_maps_keep_comin
         .callback(move |_| m.lock().unwrap().push(Instant::now()))
         .wait()
         .unwrap();
-    let statuses: Arc<Mutex<Vec<VehicleStatus>>> = Arc::default();
-    let st = statuses.clone();
-    let _status_sub = session
-        .declare_subscriber(format!("fleet/{VEHICLE}/status"))
-        .callback(move |s| {
-            if let Ok(v) = VehicleStatus::decode(s.payload().to_bytes().as_ref()) {
-                st.lock().unwrap().push(v);
-            }
-        })
-        .wait()
-        .unwrap();
+    let (_status_sub, statuses) =
+        rr_tests::collect::<VehicleStatus>(&session, &format!("fleet/{VEHICLE}/status"));
 
     let spool = dir.path().join("spool");
     let cfg = dir.path().join("edge.toml");
