@@ -247,3 +247,79 @@ fn snapshots_hold_consistent_samples_share_shards_and_refuse_bad_input() {
     let err = Snapshot::open(&root, &report.id).err().unwrap();
     assert!(err.to_string().contains("modified"), "{err}");
 }
+
+/// The hub labels one spool segment at a time: the whole recording feeds the labels, only the
+/// window's camera frames become samples. Two windows that split a drive must give exactly the
+/// whole drive's samples, with the same labels, and assemble into one snapshot.
+#[test]
+fn windowed_labelling_splits_a_drive_into_the_same_samples() {
+    use hindsight::dataset::{assemble_snapshot, label_drive};
+    let dir = tempfile::tempdir().unwrap();
+    let a = record(dir.path(), "oak-savanna:12", 6.0);
+    let root = dir.path().join("store");
+    let cfg = config();
+    let whole = label_drive(&root, &input(&a), None, None, &cfg, |_| {}).unwrap();
+    assert!(!whole.cached);
+    let stamps: Vec<u64> = whole.entry.samples.iter().map(|s| s.stamp_ns).collect();
+    assert!(stamps.len() > 40, "{} samples", stamps.len());
+    let cut = stamps[stamps.len() / 2];
+    let first = label_drive(
+        &root,
+        &input(&a),
+        Some((0, cut)),
+        Some("seg-0"),
+        &cfg,
+        |_| {},
+    )
+    .unwrap();
+    let second = label_drive(
+        &root,
+        &input(&a),
+        Some((cut, u64::MAX)),
+        Some("seg-1"),
+        &cfg,
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(first.entry.name, "seg-0");
+    assert!(first.entry.samples.iter().all(|s| s.stamp_ns < cut));
+    assert!(second.entry.samples.iter().all(|s| s.stamp_ns >= cut));
+    let joined: Vec<u64> = first
+        .entry
+        .samples
+        .iter()
+        .chain(&second.entry.samples)
+        .map(|s| s.stamp_ns)
+        .collect();
+    assert_eq!(joined, stamps);
+    // Same labels: the first sample of the second window equals the whole drive's sample there.
+    let read = |e: &hindsight::dataset::snapshot::RecordingEntry, i: usize| {
+        let r = e.samples[i];
+        hindsight::dataset::Shard::open(&root, &e.shards[r.shard].hash)
+            .unwrap()
+            .sample(r.index)
+            .unwrap()
+    };
+    let k = stamps.len() / 2;
+    let (x, y) = (read(&whole.entry, k), read(&second.entry, 0));
+    assert_eq!(x.stamp_ns, y.stamp_ns);
+    let lx = x.maps.layer("hindsight/traversability").unwrap();
+    let ly = y.maps.layer("hindsight/traversability").unwrap();
+    assert_eq!(lx.len(), ly.len());
+    assert!(lx.iter().zip(ly).all(|(p, q)| p.to_bits() == q.to_bits()));
+    // Labelling the same window again is a cache hit.
+    let again = label_drive(&root, &input(&a), Some((0, cut)), None, &cfg, |_| {}).unwrap();
+    assert!(again.cached);
+    assert_eq!(again.new_shards, 0);
+    // An empty window is refused.
+    assert!(label_drive(&root, &input(&a), Some((cut, cut)), None, &cfg, |_| {}).is_err());
+    let manifest = assemble_snapshot(&root, vec![first.entry, second.entry], None, &cfg).unwrap();
+    let n = stamps.len();
+    let total: usize = [Split::Train, Split::Val, Split::Test]
+        .iter()
+        .map(|s| manifest.count(*s))
+        .sum();
+    assert_eq!(total, n);
+    let snap = Snapshot::open(&root, &manifest.id().unwrap()).unwrap();
+    assert!(snap.verify().unwrap() > 0);
+}

@@ -180,6 +180,103 @@ pub fn file_sha256(path: &Path) -> Result<String, DatasetError> {
     Ok(super::hex(&h.finalize()))
 }
 
+/// One drive labelled into the store: its recording entry and how it got there.
+#[derive(Debug, Clone)]
+pub struct LabelledDrive {
+    /// The drive's samples and shards, ready for [`assemble_snapshot`].
+    pub entry: RecordingEntry,
+    /// True when the entry came from the store's cache (an identical drive was labelled before).
+    pub cached: bool,
+    /// Shards written now.
+    pub new_shards: usize,
+    /// Shards that were in the store already.
+    pub shared_shards: usize,
+}
+
+/// The content identity of a drive input: the sensor recording's SHA-256, combined with the
+/// maps recording's when they are separate.
+pub fn drive_content_sha256(d: &DriveInput) -> Result<String, DatasetError> {
+    let mut content = file_sha256(&d.sensors)?;
+    if let Some(m) = &d.maps {
+        content = sha256_hex(format!("{content}{}", file_sha256(m)?).as_bytes());
+    }
+    Ok(content)
+}
+
+/// Labels one drive into the store at `root` (hindsight labels, inputs, shards) and caches its
+/// entry, or takes the cached entry of an identical earlier labelling. With `samples_between =
+/// Some((start, end))` only camera frames with `start <= t < end` become samples while the whole
+/// recording still feeds the labels: the hub labels one spool segment at a time with its
+/// neighbours as the past and future context of Algorithm 1. `name` replaces the entry's
+/// informational name (default: the sensor file's name).
+pub fn label_drive(
+    root: &Path,
+    d: &DriveInput,
+    samples_between: Option<(u64, u64)>,
+    name: Option<&str>,
+    config: &BuildConfig,
+    progress: impl FnMut(f64),
+) -> Result<LabelledDrive, DatasetError> {
+    config.validate()?;
+    let content = drive_content_sha256(d)?;
+    label_drive_with_content(root, d, content, samples_between, name, config, progress)
+}
+
+fn label_drive_with_content(
+    root: &Path,
+    d: &DriveInput,
+    content: String,
+    samples_between: Option<(u64, u64)>,
+    name: Option<&str>,
+    config: &BuildConfig,
+    mut progress: impl FnMut(f64),
+) -> Result<LabelledDrive, DatasetError> {
+    if let Some((a, b)) = samples_between
+        && a >= b
+    {
+        return Err(DatasetError::Config(format!(
+            "sample window [{a}, {b}) ns is empty; its start must lie before its end"
+        )));
+    }
+    let settings_json = serde_json::to_string(&config.settings())
+        .map_err(|e| DatasetError::Config(format!("settings do not serialise: {e}")))?;
+    // A windowed labelling is another entry than the whole drive's; whole drives keep the keys
+    // of earlier builds so their caches stay valid.
+    let window = samples_between.map_or_else(String::new, |(a, b)| format!("\nsamples {a}..{b}"));
+    let key = sha256_hex(
+        format!("{FORMAT}\n{BUILD_REVISION}\n{settings_json}\n{content}{window}").as_bytes(),
+    );
+    if let Some(mut entry) = snapshot::cached_entry(root, &key) {
+        tracing::info!(drive = %d.sensors.display(), "unchanged since an earlier build: shards shared");
+        progress(1.0);
+        if let Some(n) = name {
+            entry.name = n.to_string();
+        }
+        let shared_shards = entry.shards.len();
+        return Ok(LabelledDrive {
+            entry,
+            cached: true,
+            new_shards: 0,
+            shared_shards,
+        });
+    }
+    let drive = Drive::open(&d.sensors, d.maps.as_deref())?;
+    let mut entry = build_recording(&drive, config, root, samples_between, progress)?;
+    entry.content_sha256 = content;
+    if let Some(n) = name {
+        entry.name = n.to_string();
+    }
+    let new_shards = entry.shards.iter().filter(|s| !s.reused).count();
+    let shared_shards = entry.shards.len() - new_shards;
+    snapshot::store_entry(root, &key, &entry)?;
+    Ok(LabelledDrive {
+        entry,
+        cached: false,
+        new_shards,
+        shared_shards,
+    })
+}
+
 /// Builds a snapshot in the store at `root` from `drives`, on top of the recordings of the
 /// snapshot `base` (if any), and returns its report. `progress(drive, fraction)` is called as
 /// each drive is worked through.
@@ -208,43 +305,58 @@ pub fn build_snapshot(
         shared_recordings += snap.manifest().recordings.len();
         recordings.extend(snap.manifest().recordings.iter().cloned());
     }
-    let settings_json = serde_json::to_string(&settings)
-        .map_err(|e| DatasetError::Config(format!("settings do not serialise: {e}")))?;
     let (mut new_shards, mut shared_shards, mut built) = (0, 0, 0);
     for (i, d) in drives.iter().enumerate() {
-        let mut content = file_sha256(&d.sensors)?;
-        if let Some(m) = &d.maps {
-            content = sha256_hex(format!("{content}{}", file_sha256(m)?).as_bytes());
-        }
+        let content = drive_content_sha256(d)?;
         if recordings.iter().any(|r| r.content_sha256 == content) {
             tracing::warn!(drive = %d.sensors.display(), "drive given twice (same content); added once");
             continue;
         }
-        let key = sha256_hex(
-            format!("{FORMAT}\n{BUILD_REVISION}\n{settings_json}\n{content}").as_bytes(),
-        );
-        if let Some(entry) = snapshot::cached_entry(root, &key) {
-            tracing::info!(drive = %d.sensors.display(), "unchanged since an earlier build: shards shared");
+        let labelled =
+            label_drive_with_content(root, d, content, None, None, config, |f| progress(i, f))?;
+        if labelled.cached {
             shared_recordings += 1;
-            shared_shards += entry.shards.len();
-            recordings.push(entry);
-            progress(i, 1.0);
-            continue;
+        } else {
+            built += 1;
         }
-        let drive = Drive::open(&d.sensors, d.maps.as_deref())?;
-        let mut entry = build_recording(&drive, config, root, |f| progress(i, f))?;
-        entry.content_sha256 = content;
-        for s in &entry.shards {
-            if s.reused {
-                shared_shards += 1;
-            } else {
-                new_shards += 1;
-            }
-        }
-        snapshot::store_entry(root, &key, &entry)?;
-        recordings.push(entry);
-        built += 1;
+        new_shards += labelled.new_shards;
+        shared_shards += labelled.shared_shards;
+        recordings.push(labelled.entry);
     }
+    let manifest = assemble_snapshot(root, recordings, parent, config)?;
+    let id = manifest.id()?;
+    let mut skipped = BTreeMap::new();
+    for r in &manifest.recordings {
+        for (k, v) in &r.skipped {
+            *skipped.entry(k.clone()).or_default() += v;
+        }
+    }
+    Ok(BuildReport {
+        samples: snapshot::Split::ALL
+            .iter()
+            .map(|s| (s.name(), manifest.count(*s)))
+            .collect(),
+        id,
+        skipped,
+        built_recordings: built,
+        shared_recordings,
+        new_shards,
+        shared_shards,
+    })
+}
+
+/// Stores a snapshot of labelled `recordings` (from [`label_drive`]; their shards must be in
+/// the store) under `parent`: splits by the config's rule, loss weights over the training split
+/// (paper Section III-E), the immutable manifest. Returns the stored manifest; its id is
+/// [`Manifest::id`]. The same recordings and settings always give the same id.
+pub fn assemble_snapshot(
+    root: &Path,
+    recordings: Vec<RecordingEntry>,
+    parent: Option<String>,
+    config: &BuildConfig,
+) -> Result<Manifest, DatasetError> {
+    config.validate()?;
+    let settings = config.settings();
     if recordings.iter().all(|r| r.samples.is_empty()) {
         let skipped: BTreeMap<String, u64> = recordings
             .iter()
@@ -293,25 +405,8 @@ pub fn build_snapshot(
         loss_weights: LossWeights::new(config.weight_bins)?,
     };
     manifest.loss_weights = loss_weights(root, &manifest, config.weight_bins)?;
-    let id = snapshot::store(root, &manifest)?;
-    let mut skipped = BTreeMap::new();
-    for r in &manifest.recordings {
-        for (k, v) in &r.skipped {
-            *skipped.entry(k.clone()).or_default() += v;
-        }
-    }
-    Ok(BuildReport {
-        samples: snapshot::Split::ALL
-            .iter()
-            .map(|s| (s.name(), manifest.count(*s)))
-            .collect(),
-        id,
-        skipped,
-        built_recordings: built,
-        shared_recordings,
-        new_shards,
-        shared_shards,
-    })
+    snapshot::store(root, &manifest)?;
+    Ok(manifest)
 }
 
 fn split_of(r: &RecordingEntry, rule: &SplitRule, train_fraction: f64) -> RecordingSplit {
@@ -570,14 +665,18 @@ impl Assembler<'_> {
     }
 }
 
-/// Builds one drive's samples into shards.
+/// Builds one drive's samples into shards (only those in `samples_between`, when given).
 pub fn build_recording(
     drive: &Drive,
     config: &BuildConfig,
     root: &Path,
+    samples_between: Option<(u64, u64)>,
     mut progress: impl FnMut(f64),
 ) -> Result<RecordingEntry, DatasetError> {
-    let times = drive.sample_times(config.min_travel_m, config.truth_only)?;
+    let mut times = drive.sample_times(config.min_travel_m, config.truth_only)?;
+    if let Some((a, b)) = samples_between {
+        times.retain(|t| (a..b).contains(t));
+    }
     let mut fusion = HindsightFusion::new(config.hindsight.clone())?;
     for &t in &times {
         if let Some(pose) = drive.pose_at(t) {

@@ -17,13 +17,16 @@ pub mod shard;
 pub mod snapshot;
 pub mod weights;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use gridmap::recording::RecordingError;
 
 use crate::HindsightError;
 
-pub use build::{BuildConfig, BuildReport, DriveInput, SplitRule, build_snapshot};
+pub use build::{
+    BuildConfig, BuildReport, DriveInput, LabelledDrive, SplitRule, assemble_snapshot,
+    build_snapshot, drive_content_sha256, label_drive,
+};
 pub use shard::{SampleData, Shard};
 pub use snapshot::{Manifest, Snapshot, Split};
 pub use weights::{LossWeights, WeightHistogram};
@@ -107,6 +110,39 @@ impl DatasetError {
             reason: reason.into(),
         }
     }
+}
+
+/// Writes `bytes` to `path` so that a crash leaves either the old state or the whole file: a
+/// temporary file beside it, fsynced, renamed over, and the directory fsynced, since the hub
+/// records snapshots and labels in its catalogue only after they are on disk. `read_only`
+/// marks immutable files (snapshots).
+pub(crate) fn write_durably(
+    path: &Path,
+    bytes: &[u8],
+    read_only: bool,
+) -> Result<(), DatasetError> {
+    use std::io::Write;
+    let dir = path.parent().unwrap_or_else(|| Path::new("."));
+    std::fs::create_dir_all(dir).map_err(DatasetError::io(dir))?;
+    let name = path
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().to_string());
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    let mut f = std::fs::File::create(&tmp).map_err(DatasetError::io(&tmp))?;
+    f.write_all(bytes).map_err(DatasetError::io(&tmp))?;
+    f.sync_all().map_err(DatasetError::io(&tmp))?;
+    drop(f);
+    if read_only {
+        let mut perms = std::fs::metadata(&tmp)
+            .map_err(DatasetError::io(&tmp))?
+            .permissions();
+        perms.set_readonly(true);
+        std::fs::set_permissions(&tmp, perms).map_err(DatasetError::io(&tmp))?;
+    }
+    std::fs::rename(&tmp, path).map_err(DatasetError::io(path))?;
+    std::fs::File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(DatasetError::io(dir))
 }
 
 /// Lower-case hex SHA-256 of `bytes`.

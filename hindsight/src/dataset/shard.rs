@@ -268,14 +268,7 @@ pub fn store(root: &Path, bytes: &[u8], samples: usize) -> Result<ShardInfo, Dat
     if info.reused {
         return Ok(info);
     }
-    let dir = root.join("shards");
-    std::fs::create_dir_all(&dir).map_err(DatasetError::io(&dir))?;
-    let tmp = dir.join(format!(".{hash}.tmp"));
-    std::fs::write(&tmp, bytes).map_err(DatasetError::io(&tmp))?;
-    std::fs::File::open(&tmp)
-        .and_then(|f| f.sync_all())
-        .map_err(DatasetError::io(&tmp))?;
-    std::fs::rename(&tmp, &path).map_err(DatasetError::io(&path))?;
+    super::write_durably(&path, bytes, false)?;
     Ok(info)
 }
 

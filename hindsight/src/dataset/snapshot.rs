@@ -216,14 +216,7 @@ pub fn store(root: &Path, manifest: &Manifest) -> Result<String, DatasetError> {
     }
     let json = serde_json::to_vec_pretty(manifest)
         .map_err(|e| DatasetError::Config(format!("manifest does not serialise: {e}")))?;
-    let tmp = dir.join(format!(".{id}.tmp"));
-    std::fs::write(&tmp, json).map_err(DatasetError::io(&tmp))?;
-    let mut perms = std::fs::metadata(&tmp)
-        .map_err(DatasetError::io(&tmp))?
-        .permissions();
-    perms.set_readonly(true);
-    std::fs::set_permissions(&tmp, perms).map_err(DatasetError::io(&tmp))?;
-    std::fs::rename(&tmp, &path).map_err(DatasetError::io(&path))?;
+    super::write_durably(&path, &json, true)?;
     Ok(id)
 }
 
@@ -400,7 +393,5 @@ pub fn store_entry(root: &Path, key: &str, entry: &RecordingEntry) -> Result<(),
     }
     let json = serde_json::to_vec_pretty(entry)
         .map_err(|e| DatasetError::Config(format!("entry does not serialise: {e}")))?;
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, json).map_err(DatasetError::io(&tmp))?;
-    std::fs::rename(&tmp, &path).map_err(DatasetError::io(&path))
+    super::write_durably(&path, &json, false)
 }

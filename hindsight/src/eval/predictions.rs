@@ -122,6 +122,19 @@ pub fn write_prediction_set(
     Ok(())
 }
 
+/// File name of a model's cached prediction set for one split of one snapshot,
+/// `<sha[..16]>-<snapshot[..16]>-<split>.safetensors`: `rr-eval --model` and the hub's gate keep
+/// their sets under one directory (`<dataset root>/predictions/`) by this name, so a set made by
+/// one is found by the other.
+pub fn cache_file_name(model_sha256: &str, snapshot_id: &str, split: &str) -> String {
+    let head = |s: &str| s.chars().take(16).collect::<String>();
+    format!(
+        "{}-{}-{split}.safetensors",
+        head(model_sha256),
+        head(snapshot_id)
+    )
+}
+
 /// A prediction set read back.
 #[derive(Debug, Clone)]
 pub struct PredictionSet {
@@ -238,6 +251,18 @@ impl PredictionSet {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cache_names_take_sixteen_digits_of_each_hash() {
+        let sha = "0123456789abcdef0123456789abcdef";
+        let snap = "fedcba9876543210fedcba9876543210";
+        assert_eq!(
+            cache_file_name(sha, snap, "test"),
+            "0123456789abcdef-fedcba9876543210-test.safetensors"
+        );
+        // Short ids are used whole rather than panicking on the slice.
+        assert_eq!(cache_file_name("ab", "cd", "val"), "ab-cd-val.safetensors");
+    }
 
     #[test]
     fn round_trip_and_refusals() {
