@@ -26,6 +26,8 @@ use prost::Message;
 use rr_proto::roadrunner::v1::{SegmentAck, SegmentIndex, SegmentManifest};
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
+
+use crate::catalogue::{Catalogue, SegmentRecord};
 use tokio::task::JoinHandle;
 use zenoh::Session;
 use zenoh::query::ConsolidationMode;
@@ -188,6 +190,10 @@ pub enum IngestError {
         /// The quarantined file.
         path: PathBuf,
     },
+    /// The catalogue could not record a stored segment; it is not acknowledged (the vehicle
+    /// offers it again and the hub records it then, without fetching it again).
+    #[error("catalogue: {0}; the segment is stored but not acknowledged yet")]
+    Catalogue(String),
     /// The ingest (or the vehicle's task) was told to stop.
     #[error("stopped")]
     Stopped,
@@ -232,6 +238,8 @@ pub struct IngestStats {
     pub quarantined: u64,
     /// Manifests rejected (counted once per segment and problem).
     pub manifests_rejected: u64,
+    /// Segments newly recorded in the catalogue.
+    pub segments_catalogued: u64,
 }
 
 #[derive(Debug, Default)]
@@ -245,6 +253,7 @@ struct Counters {
     acks_refused: AtomicU64,
     quarantined: AtomicU64,
     manifests_rejected: AtomicU64,
+    segments_catalogued: AtomicU64,
 }
 
 fn bump(c: &AtomicU64, n: u64) {
@@ -264,6 +273,7 @@ impl Counters {
             acks_refused: g(&self.acks_refused),
             quarantined: g(&self.quarantined),
             manifests_rejected: g(&self.manifests_rejected),
+            segments_catalogued: g(&self.segments_catalogued),
         }
     }
 }
@@ -275,6 +285,7 @@ pub struct Ingest {
     store: Arc<Store>,
     config: Arc<IngestConfig>,
     counters: Arc<Counters>,
+    catalogue: Option<Arc<Catalogue>>,
 }
 
 struct VehicleTask {
@@ -296,7 +307,15 @@ impl Ingest {
             store,
             config: Arc::new(config),
             counters: Arc::new(Counters::default()),
+            catalogue: None,
         })
+    }
+
+    /// Records every stored segment in `catalogue` (flushed) before acknowledging it, so an
+    /// acknowledged segment is always catalogued.
+    pub fn with_catalogue(mut self, catalogue: Arc<Catalogue>) -> Self {
+        self.catalogue = Some(catalogue);
+        self
     }
 
     /// The counters so far.
@@ -400,6 +419,7 @@ impl Ingest {
                     store: self.store.clone(),
                     config: self.config.clone(),
                     counters: self.counters.clone(),
+                    catalogue: self.catalogue.clone(),
                     keys: VehicleKeys::new(vehicle),
                     vehicle: vehicle.to_string(),
                     stop: stop_rx,
@@ -479,6 +499,7 @@ struct Worker {
     store: Arc<Store>,
     config: Arc<IngestConfig>,
     counters: Arc<Counters>,
+    catalogue: Option<Arc<Catalogue>>,
     keys: VehicleKeys,
     vehicle: String,
     stop: watch::Receiver<bool>,
@@ -525,6 +546,7 @@ impl Worker {
             IngestError::Manifest { .. }
             | IngestError::Quarantined { .. }
             | IngestError::Store(_)
+            | IngestError::Catalogue(_)
             | IngestError::Task(_) => tracing::error!(vehicle = %self.vehicle, "ingest: {msg}"),
             _ => tracing::warn!(vehicle = %self.vehicle, "ingest: {msg}"),
         }
@@ -731,7 +753,26 @@ impl Worker {
                 true
             }
         };
+        self.catalogue(m).await?;
         self.ack(m, !fetched).await
+    }
+
+    /// Records the stored segment `m` in the catalogue and flushes it (a no-op for a segment
+    /// catalogued before).
+    async fn catalogue(&self, m: &SegmentManifest) -> Result<(), IngestError> {
+        let Some(catalogue) = self.catalogue.clone() else {
+            return Ok(());
+        };
+        let mut record = SegmentRecord::from_manifest(m, crate::fsutil::now_unix_ms());
+        record.vehicle = self.vehicle.clone();
+        let added = tokio::task::spawn_blocking(move || catalogue.record_segment(&record))
+            .await
+            .map_err(|e| IngestError::Task(e.to_string()))?
+            .map_err(|e| IngestError::Catalogue(e.to_string()))?;
+        if added {
+            bump(&self.counters.segments_catalogued, 1);
+        }
+        Ok(())
     }
 
     async fn fetch(&mut self, m: &SegmentManifest) -> Result<IngestRecord, IngestError> {

@@ -7,9 +7,11 @@
 //! - [`manifest`]: checks of a vehicle's segment manifest;
 //! - [`config`]: the hub's settings, shared by its services.
 
+pub mod catalogue;
 pub mod config;
 mod fsutil;
 pub mod ingest;
+pub mod labels;
 pub mod manifest;
 pub mod store;
 

@@ -1039,6 +1039,41 @@ impl Store {
         read_jsonl(&self.log(REFUSED_LOG))
     }
 
+    /// The stored segments' `(vehicle, segment id)`, sorted.
+    pub fn segment_ids(&self) -> Result<Vec<(String, String)>, StoreError> {
+        Ok(self
+            .records()?
+            .into_iter()
+            .map(|(vehicle, id, _)| (vehicle, id))
+            .collect())
+    }
+
+    /// A stored segment's sha256 and manifest, as the catalogue is rebuilt from them. The
+    /// manifest is the one beside the blob; when another segment brought the same bytes first,
+    /// its vehicle and segment id are replaced by this segment's. `None` when the segment is not
+    /// stored.
+    pub fn segment_manifest(
+        &self,
+        vehicle: &str,
+        segment_id: &str,
+    ) -> Result<Option<(String, SegmentManifest)>, StoreError> {
+        let Some(sha) = self.lookup(vehicle, segment_id)? else {
+            return Ok(None);
+        };
+        let path = self.blob_manifest_path(&sha)?;
+        let Some(mut m) = self.read_manifest(&path)? else {
+            return Err(StoreError::Damaged {
+                path,
+                detail: format!(
+                    "segment `{segment_id}` of `{vehicle}` names blob {sha}, which has no manifest; run `rr-hub verify`"
+                ),
+            });
+        };
+        m.vehicle_id = vehicle.to_string();
+        m.segment_id = segment_id.to_string();
+        Ok(Some((sha, m)))
+    }
+
     /// Every stored segment, by vehicle and segment id.
     pub fn list(&self) -> Result<Vec<SegmentListing>, StoreError> {
         let mut out = Vec::new();
