@@ -10,6 +10,7 @@
 pub mod catalogue;
 pub mod config;
 mod fsutil;
+pub mod gate;
 pub mod ingest;
 pub mod labels;
 pub mod manifest;
