@@ -9,11 +9,13 @@
 
 pub mod catalogue;
 pub mod config;
+pub mod executor;
 mod fsutil;
 pub mod gate;
 pub mod ingest;
 pub mod labels;
 pub mod manifest;
+pub mod scheduler;
 pub mod store;
 
 pub use config::HubConfig;

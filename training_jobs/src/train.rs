@@ -411,6 +411,19 @@ pub fn train(
                 window.1 / k,
                 window.2 / k
             ));
+            // Without a terminal the bar draws nothing, so a job's log (rr-hub's scheduler
+            // reads these fields) gets the same progress as plain lines.
+            if opts.progress && bar.is_hidden() {
+                let taken = progress.step - resumed_from;
+                tracing::info!(
+                    step = progress.step,
+                    steps = opts.steps,
+                    loss = window.0 / k,
+                    samples_per_s = (taken as f64 * opts.batch_size as f64)
+                        / started.elapsed().as_secs_f64().max(1e-9),
+                    "training progress"
+                );
+            }
             window = (0.0, 0.0, 0.0, 0);
         }
         bar.set_position(progress.step);
