@@ -1,13 +1,16 @@
 //! The hub's settings: where its data lives, how it joins the fleet's Zenoh network, and each
-//! service's section. The `rr-hub serve` flags fill it today; a `hub.toml` will deserialize
-//! into the same struct.
+//! service's section. `rr-hub serve --config hub.toml` reads them (see `deploy/hub.toml`, which
+//! lists every field with its default); the command's flags override the file.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use edge::config::{ZenohMode, ZenohSection};
 use serde::Deserialize;
 
+use crate::flywheel::TrainingConfig;
+use crate::gate::GateConfig;
 use crate::ingest::{IngestConfig, IngestError};
+use crate::labels::LabelConfig;
 
 /// The default listening endpoint: localhost only, so a hub started without flags exposes
 /// nothing; a deployment names its interfaces.
@@ -25,6 +28,85 @@ pub struct HubConfig {
     /// The segment ingest.
     #[serde(default)]
     pub ingest: IngestConfig,
+    /// Labels and snapshot cutting.
+    #[serde(default)]
+    pub labels: LabelConfig,
+    /// The training jobs.
+    #[serde(default)]
+    pub training: TrainingConfig,
+    /// Where the training jobs run.
+    #[serde(default)]
+    pub executor: ExecutorSection,
+    /// The validation gate.
+    #[serde(default)]
+    pub gate: GateConfig,
+    /// The model registry.
+    #[serde(default)]
+    pub registry: RegistrySection,
+    /// Whether the flywheel (labels, training, gate) runs beside the ingest.
+    #[serde(default = "default_true")]
+    pub flywheel: bool,
+}
+
+fn default_true() -> bool {
+    true
+}
+
+/// `[executor]`: where training jobs run.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, tag = "kind", rename_all = "snake_case")]
+pub enum ExecutorSection {
+    /// `rr-train` as a child process of the hub (the default).
+    Local {
+        /// The `rr-train` binary (default: beside `rr-hub`).
+        #[serde(default)]
+        rr_train: Option<PathBuf>,
+    },
+    /// A Kubernetes Job per attempt, through the API server (`deploy/kubernetes/`).
+    Kubernetes {
+        /// The API server (default: in-cluster, from the service account).
+        #[serde(default)]
+        api_server: Option<String>,
+        /// Namespace (default: the service account's).
+        #[serde(default)]
+        namespace: Option<String>,
+        /// Bearer token file (default: the service account's).
+        #[serde(default)]
+        token_file: Option<PathBuf>,
+        /// CA of the API server (default: the service account's `ca.crt`).
+        #[serde(default)]
+        ca_file: Option<PathBuf>,
+        /// The `rr-train` image.
+        image: String,
+        /// The Job template.
+        #[serde(default = "default_template")]
+        template: PathBuf,
+        /// The PersistentVolumeClaim holding the data directory.
+        data_claim: String,
+        /// Where the training pod mounts it (default: the hub's own data path).
+        #[serde(default)]
+        pod_data_dir: Option<PathBuf>,
+    },
+}
+
+fn default_template() -> PathBuf {
+    PathBuf::from("/etc/roadrunner/train-job.yaml")
+}
+
+impl Default for ExecutorSection {
+    fn default() -> Self {
+        Self::Local { rr_train: None }
+    }
+}
+
+/// `[registry]`: the model registry.
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RegistrySection {
+    /// The hub's ed25519 signing key (default: `<data>/registry/signing.key`, created on first
+    /// use; keep a copy: edges trust only its public key).
+    #[serde(default)]
+    pub key_file: Option<PathBuf>,
 }
 
 fn default_zenoh() -> ZenohSection {
@@ -45,7 +127,41 @@ impl HubConfig {
             data_dir: data_dir.into(),
             zenoh: default_zenoh(),
             ingest: IngestConfig::default(),
+            labels: LabelConfig::default(),
+            training: TrainingConfig::default(),
+            executor: ExecutorSection::default(),
+            gate: GateConfig::default(),
+            registry: RegistrySection::default(),
+            flywheel: true,
         }
+    }
+
+    /// Reads `hub.toml` at `path`; a relative `data_dir` is taken relative to the file.
+    pub fn load(path: &Path) -> Result<Self, IngestError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| IngestError::Config(format!("cannot read {}: {e}", path.display())))?;
+        let mut c: Self = toml::from_str(&text).map_err(|e| {
+            IngestError::Config(format!(
+                "{}: {e}(every field is listed in deploy/hub.toml)",
+                path.display()
+            ))
+        })?;
+        if c.data_dir.is_relative()
+            && let Some(dir) = path.parent()
+        {
+            c.data_dir = dir.join(&c.data_dir);
+        }
+        Ok(c)
+    }
+
+    /// The dataset store inside the data directory.
+    pub fn datasets_dir(&self) -> PathBuf {
+        self.data_dir.join("datasets")
+    }
+
+    /// The model registry inside the data directory.
+    pub fn registry_dir(&self) -> PathBuf {
+        self.data_dir.join("registry")
     }
 
     /// Checks the settings; the error names the field.
@@ -61,7 +177,33 @@ impl HubConfig {
                     .into(),
             ));
         }
-        self.ingest.validate()
+        self.ingest.validate()?;
+        self.labels
+            .build_config()
+            .map_err(|e| IngestError::Config(e.to_string()))?;
+        self.gate
+            .validate()
+            .map_err(|e| IngestError::Config(format!("gate: {e}")))?;
+        let t = &self.training;
+        if t.steps == 0 || t.batch_size == 0 || t.max_attempts == 0 || t.max_concurrent == 0 {
+            return Err(IngestError::Config(format!(
+                "training: steps ({}), batch_size ({}), max_attempts ({}) and max_concurrent ({}) must be at least 1",
+                t.steps, t.batch_size, t.max_attempts, t.max_concurrent
+            )));
+        }
+        if !(t.retry_backoff_s.is_finite() && t.retry_backoff_s >= 0.0) {
+            return Err(IngestError::Config(format!(
+                "training.retry_backoff_s = {} must be a non-negative number of seconds",
+                t.retry_backoff_s
+            )));
+        }
+        if !model_registry::registry::is_valid_name(&t.group) {
+            return Err(IngestError::Config(format!(
+                "training.group `{}` must be 1-64 characters of [a-z0-9_-]",
+                t.group
+            )));
+        }
+        Ok(())
     }
 
     /// The Zenoh configuration of [`Self::zenoh`].

@@ -40,7 +40,7 @@ use crate::store::{IngestRecord, PartVerdict, RefusedVehicle, Store, StoreError}
 /// (a stop mid-commit is crash-safe; waiting only keeps the logs complete).
 const SHUTDOWN_GRACE: Duration = Duration::from_secs(30);
 
-/// Settings of the ingest (the `[ingest]` section of a future `hub.toml`).
+/// Settings of the ingest (the `[ingest]` section of `hub.toml`).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IngestConfig {

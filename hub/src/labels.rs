@@ -143,7 +143,7 @@ pub enum LabelError {
         /// The dataset store.
         root: PathBuf,
         /// The builder's error.
-        source: DatasetError,
+        source: Box<DatasetError>,
     },
 }
 
@@ -231,13 +231,11 @@ impl Labeller {
                 // The future is complete when contiguous successors reach end + future.
                 let want = seg.end_unix_ns.saturating_add(future);
                 let mut reach = seg.end_unix_ns;
-                let mut expected = seg.sequence;
-                for next in &segs[i..] {
+                for (expected, next) in (seg.sequence..).zip(&segs[i..]) {
                     if next.sequence != expected {
                         break;
                     }
                     reach = reach.max(next.end_unix_ns);
-                    expected += 1;
                 }
                 let complete = reach >= want;
                 if !(complete || idle) {
@@ -312,7 +310,7 @@ impl Labeller {
             Err(source) => {
                 return Err(LabelError::Datasets {
                     root: self.datasets.clone(),
-                    source,
+                    source: Box::new(source),
                 });
             }
         };
@@ -470,11 +468,11 @@ impl Labeller {
         )
         .map_err(|source| LabelError::Datasets {
             root: self.datasets.clone(),
-            source,
+            source: Box::new(source),
         })?;
         let id = manifest.id().map_err(|source| LabelError::Datasets {
             root: self.datasets.clone(),
-            source,
+            source: Box::new(source),
         })?;
         let record = SnapshotRecord {
             id: id.clone(),

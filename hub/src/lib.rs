@@ -10,6 +10,7 @@
 pub mod catalogue;
 pub mod config;
 pub mod executor;
+pub mod flywheel;
 mod fsutil;
 pub mod gate;
 pub mod ingest;

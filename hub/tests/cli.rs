@@ -139,6 +139,7 @@ fn serve_stops_gracefully_on_sigterm_and_rejects_bad_flags() {
             &listen,
             "--poll-ms",
             "200",
+            "--no-flywheel",
         ])
         .args(["--vehicle", "veh-1", "--hub-id", "hub-cli"])
         .env("RUST_LOG", "info,zenoh=warn")

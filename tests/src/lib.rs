@@ -85,8 +85,24 @@ pub fn collect<M: prost::Message + Default + Send + 'static>(
 /// Records a short simulated drive (the `cpu` preset with 64 x 48 camera images, which keeps it
 /// to seconds) in oak savanna world `seed`.
 pub fn record_small_drive(path: &Path, seed: u64, seconds: f64) -> Result<(), String> {
+    record_drive(
+        path,
+        seed,
+        seconds,
+        &["camera.width=64", "camera.height=48"],
+    )
+}
+
+/// Records a simulated drive at the `cpu` preset as it is (cameras at the `cpu` model's input
+/// size, so the network trains on it) in oak savanna world `seed`, with `overrides` applied.
+pub fn record_drive(
+    path: &Path,
+    seed: u64,
+    seconds: f64,
+    overrides: &[&str],
+) -> Result<(), String> {
     let mut config = sim::record::SimConfig::preset("cpu").map_err(|e| e.to_string())?;
-    for o in ["camera.width=64", "camera.height=48"] {
+    for o in overrides {
         config.apply_override(o).map_err(|e| e.to_string())?;
     }
     sim::record::Drive {

@@ -55,6 +55,8 @@ impl Rig {
             &self.endpoint,
             "--poll-ms",
             "200",
+            // The ingest alone: these tests are about the upload, not the labels.
+            "--no-flywheel",
         ]);
         for v in vehicles {
             c.args(["--vehicle", v]);

@@ -1,19 +1,24 @@
-//! `rr-hub`: the RoadRunner Fleet hub (today its segment ingest and the store's tools).
+//! `rr-hub`: the RoadRunner Fleet hub: the segment ingest, the flywheel (labels, snapshots,
+//! training, registry, gate) and the store's tools.
 
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use hub::catalogue::{CATALOGUE_DIR, Catalogue};
 use hub::config::{DEFAULT_LISTEN, HubConfig};
-use hub::ingest::Ingest;
+use hub::flywheel::Flywheel;
+use hub::ingest::{Ingest, IngestConfig};
 use hub::store::{SegmentListing, Store};
 
 #[derive(Parser)]
 #[command(
     name = "rr-hub",
     version,
-    about = "The RoadRunner Fleet hub: pulls spool segments from the vehicles into a verified store"
+    about = "The RoadRunner Fleet hub: ingests the vehicles' spools, labels, trains, gates and registers models"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -22,13 +27,19 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Runs the segment ingest until SIGINT or SIGTERM.
+    /// Runs the hub until SIGINT or SIGTERM: the segment ingest, and the flywheel (labels,
+    /// snapshots, training, registry, gate) beside it.
     Serve {
-        /// The data directory (created if missing; see hub/README.md for its layout).
+        /// The hub's configuration (deploy/hub.toml lists every field); the flags below
+        /// override it.
         #[arg(long)]
-        data: PathBuf,
-        /// Zenoh endpoint to listen on; repeat for several. Edge agents connect here.
-        #[arg(long, default_value = DEFAULT_LISTEN)]
+        config: Option<PathBuf>,
+        /// The data directory (created if missing; see hub/README.md for its layout).
+        #[arg(long, required_unless_present = "config")]
+        data: Option<PathBuf>,
+        /// Zenoh endpoint to listen on; repeat for several (default tcp/127.0.0.1:7447). Edge
+        /// agents connect here.
+        #[arg(long)]
         listen: Vec<String>,
         /// Zenoh endpoint to connect to (a router or another peer); repeat for several.
         #[arg(long)]
@@ -40,11 +51,14 @@ enum Command {
         #[arg(long)]
         hub_id: Option<String>,
         /// How often each online vehicle's spool index is queried, ms.
-        #[arg(long, default_value_t = 1000)]
-        poll_ms: u64,
+        #[arg(long)]
+        poll_ms: Option<u64>,
         /// A full Zenoh JSON5 configuration (TLS, authentication) replacing --listen/--connect.
         #[arg(long)]
         zenoh_config: Option<PathBuf>,
+        /// Only the ingest: no labels, training or gate.
+        #[arg(long)]
+        no_flywheel: bool,
     },
     /// Lists the stored segments.
     Ls {
@@ -61,12 +75,45 @@ enum Command {
         #[arg(long)]
         data: PathBuf,
     },
+    /// Rebuilds the catalogue from the segment store and the dataset store (the hub must be
+    /// stopped).
+    Reindex {
+        /// The data directory.
+        #[arg(long)]
+        data: PathBuf,
+    },
+    /// Shows the catalogue: vehicles, drives, snapshots and totals (the hub must be stopped;
+    /// a running hub answers `rr-fleet`).
+    Catalogue {
+        /// The data directory.
+        #[arg(long)]
+        data: PathBuf,
+        /// JSON instead of tables.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Asks a running hub to train now (on the newest snapshot unless --snapshot is given).
+    Train {
+        /// The hub's Zenoh endpoint.
+        #[arg(long, default_value = DEFAULT_LISTEN)]
+        connect: String,
+        /// The snapshot (default: the newest).
+        #[arg(long)]
+        snapshot: Option<String>,
+        /// Who asks (recorded with the job and the version).
+        #[arg(long)]
+        actor: String,
+        /// Why.
+        #[arg(long)]
+        reason: String,
+    },
 }
 
 fn main() -> Result<()> {
     edge::transport::init_logging();
     match Cli::parse().command {
         Command::Serve {
+            config,
             data,
             listen,
             connect,
@@ -74,18 +121,55 @@ fn main() -> Result<()> {
             hub_id,
             poll_ms,
             zenoh_config,
+            no_flywheel,
         } => {
-            let mut config = HubConfig::new(data);
-            config.zenoh.listen = listen;
-            config.zenoh.connect = connect;
-            config.zenoh.config_file = zenoh_config;
-            config.ingest.accept = vehicles;
-            config.ingest.hub_id = hub_id.unwrap_or_else(default_hub_id);
-            config.ingest.poll_interval_ms = poll_ms;
-            serve(config)
+            let mut c = match (&config, &data) {
+                (Some(path), _) => {
+                    HubConfig::load(path).with_context(|| format!("--config {}", path.display()))?
+                }
+                (None, Some(d)) => HubConfig::new(d.clone()),
+                (None, None) => anyhow::bail!("give --config FILE or --data DIR"),
+            };
+            if let Some(d) = data {
+                c.data_dir = d;
+            }
+            if !listen.is_empty() {
+                c.zenoh.listen = listen;
+            }
+            if !connect.is_empty() {
+                c.zenoh.connect = connect;
+            }
+            if zenoh_config.is_some() {
+                c.zenoh.config_file = zenoh_config;
+            }
+            if !vehicles.is_empty() {
+                c.ingest.accept = vehicles;
+            }
+            if let Some(h) = hub_id {
+                c.ingest.hub_id = h;
+            } else if c.ingest.hub_id.is_empty()
+                || c.ingest.hub_id == IngestConfig::default().hub_id
+            {
+                c.ingest.hub_id = default_hub_id();
+            }
+            if let Some(p) = poll_ms {
+                c.ingest.poll_interval_ms = p;
+            }
+            if no_flywheel {
+                c.flywheel = false;
+            }
+            serve(c)
         }
         Command::Ls { data, json } => ls(&data, json),
         Command::Verify { data } => verify(&data),
+        Command::Reindex { data } => reindex(&data),
+        Command::Catalogue { data, json } => catalogue(&data, json),
+        Command::Train {
+            connect,
+            snapshot,
+            actor,
+            reason,
+        } => train(&connect, snapshot, &actor, &reason),
     }
 }
 
@@ -119,13 +203,42 @@ fn serve(config: HubConfig) -> Result<()> {
         tracing::info!(%vehicle, %segment, bytes, "part waiting to be resumed");
     }
     let store = Arc::new(store);
+    let catalogue = Arc::new(
+        Catalogue::open(config.data_dir.join(CATALOGUE_DIR)).context("open the catalogue")?,
+    );
+    let flywheel = if config.flywheel {
+        let (f, reconciled) =
+            Flywheel::open(&config, store.clone(), catalogue.clone()).context("rr-hub serve")?;
+        tracing::info!(
+            queued = reconciled.queued.len(),
+            registered = reconciled.registered.len(),
+            gated = reconciled.gated.len(),
+            failed = reconciled.failed.len(),
+            executor = f.scheduler().executor_name(),
+            "flywheel ready"
+        );
+        Some(Arc::new(f))
+    } else {
+        None
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let flywheel_thread = flywheel.clone().map(|f| {
+        let stop = stop.clone();
+        std::thread::Builder::new()
+            .name("flywheel".into())
+            .spawn(move || run_flywheel(&f, &stop))
+    });
+    let flywheel_thread = match flywheel_thread {
+        Some(t) => Some(t.context("start the flywheel thread")?),
+        None => None,
+    };
     // Multi-thread: zenoh's blocking calls panic inside a current-thread runtime.
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .context("start the async runtime")?;
-    let stats = runtime.block_on(async {
+    let result = runtime.block_on(async {
         let session = zenoh::open(zenoh_config).await.map_err(|e| {
             anyhow::anyhow!(
                 "cannot open the Zenoh session (listen {:?}, connect {:?}): {e}; is the port in \
@@ -140,7 +253,12 @@ fn serve(config: HubConfig) -> Result<()> {
             zid = %session.zid(),
             "rr-hub serving"
         );
-        let ingest = Ingest::new(session.clone(), store, config.ingest.clone())?;
+        let _train = match &flywheel {
+            Some(f) => Some(serve_train_requests(&session, f.clone()).await?),
+            None => None,
+        };
+        let ingest = Ingest::new(session.clone(), store, config.ingest.clone())?
+            .with_catalogue(catalogue.clone());
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
             edge::transport::termination_signal().await;
@@ -152,10 +270,22 @@ fn serve(config: HubConfig) -> Result<()> {
             tracing::warn!("closing the Zenoh session: {e}");
         }
         anyhow::Ok(stats)
-    })?;
+    });
+    stop.store(true, Ordering::Relaxed);
+    if let Some(t) = flywheel_thread {
+        let _ = t.join();
+    }
+    if let Some(f) = &flywheel
+        && let Err(e) = f.scheduler().shutdown()
+    {
+        tracing::warn!("stopping the training jobs: {e}");
+    }
+    let stats = result?;
+    let totals = catalogue.totals().unwrap_or_default();
     println!(
         "rr-hub: {} segments stored ({} bytes fetched), {} already held, {} acks sent ({} \
-         refused), {} quarantined, {} manifests rejected, {} vehicles refused",
+         refused), {} quarantined, {} manifests rejected, {} vehicles refused; catalogue: {} \
+         vehicles, {} segments, {:.2} km, {} labelled samples, {} snapshots",
         stats.segments_stored,
         stats.bytes_fetched,
         stats.segments_already_held,
@@ -163,9 +293,231 @@ fn serve(config: HubConfig) -> Result<()> {
         stats.acks_refused,
         stats.quarantined,
         stats.manifests_rejected,
-        stats.vehicles_refused
+        stats.vehicles_refused,
+        totals.vehicles,
+        totals.segments,
+        totals.distance_m / 1000.0,
+        totals.labelled_samples,
+        totals.snapshots
     );
     Ok(())
+}
+
+/// The flywheel's thread: a step about once a second until `stop`. A failed step is logged
+/// and tried again; nothing it does is lost by a failure (see `hub::flywheel`).
+fn run_flywheel(f: &Flywheel, stop: &AtomicBool) {
+    let mut last_error = String::new();
+    while !stop.load(Ordering::Relaxed) {
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as u64);
+        match f.step(now) {
+            Ok(_) => last_error.clear(),
+            Err(e) => {
+                let msg = e.to_string();
+                if msg != last_error {
+                    tracing::error!("flywheel: {msg}; trying again");
+                    last_error = msg;
+                }
+            }
+        }
+        for _ in 0..10 {
+            if stop.load(Ordering::Relaxed) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+/// Serves [`hub::flywheel::TRAIN_KEY`]: an operator's request to train now.
+async fn serve_train_requests(
+    session: &zenoh::Session,
+    flywheel: Arc<Flywheel>,
+) -> Result<zenoh::query::Queryable<()>> {
+    let q = session
+        .declare_queryable(hub::flywheel::TRAIN_KEY)
+        .callback(move |query| {
+            let flywheel = flywheel.clone();
+            let payload = query
+                .payload()
+                .map(|p| p.to_bytes().to_vec())
+                .unwrap_or_default();
+            tokio::task::spawn(async move {
+                let answer = tokio::task::spawn_blocking(move || {
+                    let req: hub::flywheel::TrainRequest = serde_json::from_slice(&payload)
+                        .map_err(|e| format!("the request is not a TrainRequest in JSON: {e}"))?;
+                    let reply = flywheel.operator_train(&req)?;
+                    tracing::info!(actor = %req.actor, reason = %req.reason, job = %reply.job, version = %reply.version, "operator asked to train");
+                    serde_json::to_vec(&reply).map_err(|e| e.to_string())
+                })
+                .await
+                .unwrap_or_else(|e| Err(format!("the request failed: {e}")));
+                let key = query.key_expr().clone();
+                let sent = match answer {
+                    Ok(bytes) => query.reply(key, bytes).await,
+                    Err(msg) => query.reply_err(msg).await,
+                };
+                if let Err(e) = sent {
+                    tracing::warn!("cannot answer a training request: {e}");
+                }
+            });
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("declare the queryable {}: {e}", hub::flywheel::TRAIN_KEY))?;
+    Ok(q)
+}
+
+fn reindex(data: &std::path::Path) -> Result<()> {
+    let (store, _) = Store::open(data)
+        .with_context(|| format!("--data {} (is the hub running?)", data.display()))?;
+    let catalogue = Catalogue::open(data.join(CATALOGUE_DIR)).with_context(|| {
+        format!(
+            "open the catalogue in {} (is the hub running?)",
+            data.display()
+        )
+    })?;
+    let report = catalogue.reindex(&store, Some(&data.join("datasets")))?;
+    for p in &report.problems {
+        println!("problem: {p}");
+    }
+    println!(
+        "reindexed {} segments of {} vehicles in {} drives, {} snapshots, {} labelled segments; {} problems",
+        report.segments,
+        report.vehicles,
+        report.drives,
+        report.snapshots,
+        report.labels,
+        report.problems.len()
+    );
+    Ok(())
+}
+
+fn catalogue(data: &std::path::Path, json: bool) -> Result<()> {
+    let c = Catalogue::open(data.join(CATALOGUE_DIR)).with_context(|| {
+        format!(
+            "open the catalogue in {} (a running hub holds it: stop it, or ask it with rr-fleet)",
+            data.display()
+        )
+    })?;
+    let vehicles = c.vehicles()?;
+    let drives = c.drives()?;
+    let snapshots = c.snapshots()?;
+    let totals = c.totals()?;
+    if json {
+        let v = serde_json::json!({
+            "vehicles": vehicles, "drives": drives, "snapshots": snapshots, "totals": totals,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!("| vehicle | segments | drives | km | MB | ecoregions |");
+    println!("|---|---:|---:|---:|---:|---|");
+    for v in &vehicles {
+        println!(
+            "| {} | {} | {} | {:.2} | {:.1} | {} |",
+            v.vehicle,
+            v.segments,
+            v.drives,
+            v.distance_m / 1000.0,
+            v.bytes as f64 / 1e6,
+            v.ecoregions.iter().cloned().collect::<Vec<_>>().join(", ")
+        );
+    }
+    println!();
+    println!("| vehicle | drive | segments | start (UTC) | end (UTC) | km | world |");
+    println!("|---|---|---:|---|---|---:|---|");
+    for d in &drives {
+        println!(
+            "| {} | {} | {} | {} | {} | {:.2} | {} |",
+            d.vehicle,
+            d.drive_id,
+            d.segments,
+            utc(d.start_unix_ns),
+            utc(d.end_unix_ns),
+            d.distance_m / 1000.0,
+            d.world.as_deref().unwrap_or("-")
+        );
+    }
+    println!();
+    println!("| snapshot | parent | segments | km (new) | train | val | test |");
+    println!("|---|---|---:|---:|---:|---:|---:|");
+    for s in &snapshots {
+        let n = |k: &str| s.samples.get(k).copied().unwrap_or(0);
+        println!(
+            "| {} | {} | {} | {:.2} ({:+.2}) | {} | {} | {} |",
+            &s.id[..12.min(s.id.len())],
+            s.parent.as_deref().map_or("-", |p| &p[..12.min(p.len())]),
+            s.segments,
+            s.distance_m / 1000.0,
+            s.new_distance_m / 1000.0,
+            n("train"),
+            n("val"),
+            n("test")
+        );
+    }
+    println!();
+    println!(
+        "{} vehicles, {} drives, {} segments, {:.2} km, {:.1} MB; {} segments labelled ({} samples); {} snapshots",
+        totals.vehicles,
+        totals.drives,
+        totals.segments,
+        totals.distance_m / 1000.0,
+        totals.bytes as f64 / 1e6,
+        totals.labelled_segments,
+        totals.labelled_samples,
+        totals.snapshots
+    );
+    Ok(())
+}
+
+fn train(connect: &str, snapshot: Option<String>, actor: &str, reason: &str) -> Result<()> {
+    let req = hub::flywheel::TrainRequest {
+        snapshot,
+        actor: actor.to_string(),
+        reason: reason.to_string(),
+    };
+    let section = edge::config::ZenohSection {
+        mode: edge::config::ZenohMode::Client,
+        connect: vec![connect.to_string()],
+        listen: Vec::new(),
+        multicast_scouting: false,
+        config_file: None,
+    };
+    let zconfig = edge::transport::zenoh_config(&section).context("--connect")?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("start the async runtime")?;
+    runtime.block_on(async {
+        let session = zenoh::open(zconfig)
+            .await
+            .map_err(|e| anyhow::anyhow!("cannot reach the hub at {connect}: {e}"))?;
+        let replies = session
+            .get(hub::flywheel::TRAIN_KEY)
+            .payload(serde_json::to_vec(&req)?)
+            .timeout(Duration::from_secs(30))
+            .await
+            .map_err(|e| anyhow::anyhow!("query {}: {e}", hub::flywheel::TRAIN_KEY))?;
+        let reply = replies.recv_async().await.map_err(|_| {
+            anyhow::anyhow!("no hub answered at {connect} within 30 s; is `rr-hub serve` running with its flywheel?")
+        })?;
+        match reply.result() {
+            Ok(sample) => {
+                let r: hub::flywheel::TrainReply =
+                    serde_json::from_slice(&sample.payload().to_bytes())
+                        .context("the hub's reply")?;
+                println!("queued {} for {} on snapshot {}", r.job, r.version, r.snapshot);
+            }
+            Err(e) => {
+                let msg = String::from_utf8_lossy(&e.payload().to_bytes()).to_string();
+                anyhow::bail!("the hub refused: {msg}");
+            }
+        }
+        let _ = session.close().await;
+        anyhow::Ok(())
+    })
 }
 
 fn ls(data: &std::path::Path, json: bool) -> Result<()> {
