@@ -240,6 +240,11 @@ pub struct IngestStats {
     pub manifests_rejected: u64,
     /// Segments newly recorded in the catalogue.
     pub segments_catalogued: u64,
+    /// Segments left unstored and unacknowledged by a failed file operation of the store (a
+    /// full disk, an I/O error), counted once per segment and problem like its log line; each
+    /// is tried again at the next poll. In memory on purpose: a record on the full disk would
+    /// fail the same way, and the vehicle keeps the segment until it is acknowledged.
+    pub store_io_errors: u64,
 }
 
 #[derive(Debug, Default)]
@@ -254,6 +259,7 @@ struct Counters {
     quarantined: AtomicU64,
     manifests_rejected: AtomicU64,
     segments_catalogued: AtomicU64,
+    store_io_errors: AtomicU64,
 }
 
 fn bump(c: &AtomicU64, n: u64) {
@@ -274,6 +280,7 @@ impl Counters {
             quarantined: g(&self.quarantined),
             manifests_rejected: g(&self.manifests_rejected),
             segments_catalogued: g(&self.segments_catalogued),
+            store_io_errors: g(&self.store_io_errors),
         }
     }
 }
@@ -543,6 +550,21 @@ impl Worker {
             bump(&self.counters.manifests_rejected, 1);
         }
         match e {
+            IngestError::Store(StoreError::Io { source, .. }) => {
+                bump(&self.counters.store_io_errors, 1);
+                let hint = match source.kind() {
+                    std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded => {
+                        "free space on the hub's data disk; "
+                    }
+                    _ => "",
+                };
+                tracing::error!(
+                    vehicle = %self.vehicle,
+                    "ingest: {subject} from {} is not stored and not acknowledged: {msg}; \
+                     {hint}it is tried again at the next poll (the vehicle keeps it)",
+                    self.vehicle
+                );
+            }
             IngestError::Manifest { .. }
             | IngestError::Quarantined { .. }
             | IngestError::Store(_)
