@@ -618,12 +618,13 @@ pub fn executor(
 impl Flywheel {
     /// The flywheel of a hub with `config`, over its open store and catalogue: the labeller on
     /// `<data>/datasets`, the job queue in the catalogue's database with jobs under
-    /// `<data>/jobs`, the registry at `<data>/registry`, the gate. Then [`Self::reconcile`].
+    /// `<data>/jobs`, the registry at `<data>/registry`, the gate. Its thread calls
+    /// [`Self::reconcile`] first (a gate can take minutes; the ingest must not wait for it).
     pub fn open(
         config: &crate::config::HubConfig,
         store: Arc<crate::store::Store>,
         catalogue: Arc<Catalogue>,
-    ) -> Result<(Self, StepReport), OpenError> {
+    ) -> Result<Self, OpenError> {
         let data = &config.data_dir;
         let labeller = Labeller::new(
             store,
@@ -668,10 +669,7 @@ impl Flywheel {
             config.training.clone(),
             data.join("exports"),
         );
-        let report = flywheel
-            .reconcile()
-            .map_err(|e| OpenError::Config(format!("reconcile: {e}")))?;
-        Ok((flywheel, report))
+        Ok(flywheel)
     }
 }
 

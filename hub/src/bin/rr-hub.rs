@@ -207,16 +207,9 @@ fn serve(config: HubConfig) -> Result<()> {
         Catalogue::open(config.data_dir.join(CATALOGUE_DIR)).context("open the catalogue")?,
     );
     let flywheel = if config.flywheel {
-        let (f, reconciled) =
+        let f =
             Flywheel::open(&config, store.clone(), catalogue.clone()).context("rr-hub serve")?;
-        tracing::info!(
-            queued = reconciled.queued.len(),
-            registered = reconciled.registered.len(),
-            gated = reconciled.gated.len(),
-            failed = reconciled.failed.len(),
-            executor = f.scheduler().executor_name(),
-            "flywheel ready"
-        );
+        tracing::info!(executor = f.scheduler().executor_name(), "flywheel ready");
         Some(Arc::new(f))
     } else {
         None
@@ -273,7 +266,19 @@ fn serve(config: HubConfig) -> Result<()> {
     });
     stop.store(true, Ordering::Relaxed);
     if let Some(t) = flywheel_thread {
-        let _ = t.join();
+        // A step may be mid-way through a gate or a unit's labels (minutes): wait a little,
+        // then stop without it. Every hand-over is durable, so the next start resumes.
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        while !t.is_finished() && std::time::Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        if t.is_finished() {
+            let _ = t.join();
+        } else {
+            tracing::warn!(
+                "the flywheel is mid-step (labels or a gate); stopping without waiting, the next start resumes it"
+            );
+        }
     }
     if let Some(f) = &flywheel
         && let Err(e) = f.scheduler().shutdown()
@@ -284,7 +289,7 @@ fn serve(config: HubConfig) -> Result<()> {
     let totals = catalogue.totals().unwrap_or_default();
     println!(
         "rr-hub: {} segments stored ({} bytes fetched), {} already held, {} acks sent ({} \
-         refused), {} quarantined, {} manifests rejected, {} vehicles refused; catalogue: {} \
+         refused), {} quarantined, {} manifests rejected, {} vehicles refused, {} store I/O errors; catalogue: {} \
          vehicles, {} segments, {:.2} km, {} labelled samples, {} snapshots",
         stats.segments_stored,
         stats.bytes_fetched,
@@ -294,6 +299,7 @@ fn serve(config: HubConfig) -> Result<()> {
         stats.quarantined,
         stats.manifests_rejected,
         stats.vehicles_refused,
+        stats.store_io_errors,
         totals.vehicles,
         totals.segments,
         totals.distance_m / 1000.0,
@@ -306,18 +312,42 @@ fn serve(config: HubConfig) -> Result<()> {
 /// The flywheel's thread: a step about once a second until `stop`. A failed step is logged
 /// and tried again; nothing it does is lost by a failure (see `hub::flywheel`).
 fn run_flywheel(f: &Flywheel, stop: &AtomicBool) {
+    let mut reconciled = false;
     let mut last_error = String::new();
     while !stop.load(Ordering::Relaxed) {
+        if !reconciled {
+            match f.reconcile() {
+                Ok(r) => {
+                    reconciled = true;
+                    tracing::info!(
+                        queued = r.queued.len(),
+                        registered = r.registered.len(),
+                        gated = r.gated.len(),
+                        failed = r.failed.len(),
+                        "flywheel: reconciled what the last run left"
+                    );
+                }
+                Err(e) => {
+                    let msg = format!("reconciling what the last run left: {e}");
+                    if msg != last_error {
+                        tracing::error!("flywheel: {msg}; trying again");
+                        last_error = msg;
+                    }
+                }
+            }
+        }
         let now = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_millis() as u64);
-        match f.step(now) {
-            Ok(_) => last_error.clear(),
-            Err(e) => {
-                let msg = e.to_string();
-                if msg != last_error {
-                    tracing::error!("flywheel: {msg}; trying again");
-                    last_error = msg;
+        if reconciled {
+            match f.step(now) {
+                Ok(_) => last_error.clear(),
+                Err(e) => {
+                    let msg = e.to_string();
+                    if msg != last_error {
+                        tracing::error!("flywheel: {msg}; trying again");
+                        last_error = msg;
+                    }
                 }
             }
         }

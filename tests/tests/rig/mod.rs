@@ -1,0 +1,292 @@
+//! The hub-and-two-vehicles rig of the flywheel tests: simulated drives, `rr-edge` agents
+//! replaying them, a `rr-hub serve` with a `hub.toml`, and readers of what they leave on disk.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use gridmap::recording::{ReadFilter, RecordingReader};
+use prost::Message;
+use rr_proto::roadrunner::v1::{Odometry, SegmentManifest};
+use rr_tests::{free_port, record_drive, workspace_binary};
+use serde_json::Value;
+
+/// World seed of the training vehicle's drive.
+pub const TRAIN_SEED: u64 = 31;
+/// World seed of the held-out (test) vehicle's drive.
+pub const TEST_SEED: u64 = 32;
+
+/// Two recorded drives, a hub configuration, and the endpoint they meet on.
+pub struct Rig {
+    /// Everything lives here.
+    pub dir: tempfile::TempDir,
+    /// The hub's data directory.
+    pub data: PathBuf,
+    /// The hub's configuration.
+    pub hub_toml: PathBuf,
+    /// The hub's Zenoh endpoint.
+    pub endpoint: String,
+    /// (vehicle, drive recording, world) of the two vehicles.
+    pub vehicles: Vec<(String, PathBuf, String)>,
+}
+
+/// Distance the drive's odometry covers, metres.
+pub fn odometry_span_m(drive: &Path) -> f64 {
+    let r = RecordingReader::open(drive).unwrap();
+    let d: Vec<f64> = r
+        .read(&ReadFilter::new().topic("/odom"))
+        .map(|m| {
+            m.unwrap()
+                .decode::<Odometry>()
+                .unwrap()
+                .distance_travelled_m
+        })
+        .collect();
+    d.last().unwrap() - d.first().unwrap()
+}
+
+impl Rig {
+    /// Records the two drives (`seconds` each, `cpu` preset) and writes `hub.toml`: one
+    /// snapshot of both drives, the test vehicle's world held out, `steps` training steps.
+    pub fn new(seconds: f64, steps: u64) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let mut vehicles = Vec::new();
+        for (v, seed) in [("car-a", TRAIN_SEED), ("car-b", TEST_SEED)] {
+            let drive = d.join(format!("{v}.mcap"));
+            record_drive(&drive, seed, seconds, &[]).unwrap();
+            vehicles.push((v.to_string(), drive, format!("oak-savanna:{seed}")));
+        }
+        let (a, b) = (
+            odometry_span_m(&vehicles[0].1),
+            odometry_span_m(&vehicles[1].1),
+        );
+        assert!(a > 20.0 && b > 20.0, "drives of {a:.1} m and {b:.1} m");
+        // One snapshot of both drives: the threshold lies between one drive and both.
+        let snapshot_km = (a.max(b) + 0.5 * a.min(b)) / 1000.0;
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+        let data = d.join("hub");
+        let hub_toml = d.join("hub.toml");
+        std::fs::write(
+            &hub_toml,
+            format!(
+                r#"data_dir = "{data}"
+[zenoh]
+listen = ["{endpoint}"]
+[ingest]
+hub_id = "hub-flywheel"
+poll_interval_ms = 200
+accept = ["car-a", "car-b"]
+[labels]
+drive_idle_s = 10.0
+snapshot_every_km = {snapshot_km}
+test_worlds = ["{test_world}"]
+shard_samples = 16
+[training]
+steps = {steps}
+batch_size = 2
+max_val_samples = 0
+threads = 1
+checkpoint_every = 2
+max_attempts = 2
+retry_backoff_s = 1.0
+[gate]
+max_samples = 24
+predict_threads = 1
+"#,
+                data = data.display(),
+                test_world = vehicles[1].2,
+            ),
+        )
+        .unwrap();
+        Self {
+            dir,
+            data,
+            hub_toml,
+            endpoint,
+            vehicles,
+        }
+    }
+
+    /// A path in the rig's directory.
+    pub fn path(&self, p: &str) -> PathBuf {
+        self.dir.path().join(p)
+    }
+
+    /// Starts both vehicles' agents: replay in real time, then keep serving the spool.
+    pub fn start_edges(&self, linger_s: u64) -> Vec<Child> {
+        self.vehicles
+            .iter()
+            .map(|(v, drive, world)| {
+                let cfg = self.path(&format!("{v}.toml"));
+                std::fs::write(
+                    &cfg,
+                    format!(
+                        "[vehicle]\nid = \"{v}\"\n[zenoh]\nconnect = [\"{}\"]\n\
+                         [spool]\ndir = \"{}\"\nsegment_seconds = 6.0\nflush_seconds = 0.5\n\
+                         tags = [\"ecoregion=oak_savanna\", \"world={world}\"]\n\
+                         [model]\nslot_dir = \"{}\"\n",
+                        self.endpoint,
+                        self.spool(v).display(),
+                        self.path(&format!("models-{v}")).display()
+                    ),
+                )
+                .unwrap();
+                Command::new(workspace_binary("rr-edge"))
+                    .args(["run", "--config"])
+                    .arg(&cfg)
+                    .arg("--replay")
+                    .arg(drive)
+                    .args(["--speed", "realtime", "--drive-id", &format!("drive-{v}")])
+                    .args([
+                        "--xracer-preset",
+                        "cpu",
+                        "--linger-s",
+                        &linger_s.to_string(),
+                    ])
+                    .stdout(Stdio::null())
+                    .stderr(Stdio::null())
+                    .spawn()
+                    .unwrap()
+            })
+            .collect()
+    }
+
+    /// A vehicle's spool directory.
+    pub fn spool(&self, vehicle: &str) -> PathBuf {
+        self.path(&format!("spool-{vehicle}"))
+    }
+
+    /// A vehicle's finalised segments: (manifest, acknowledged by the hub).
+    pub fn spool_segments(&self, vehicle: &str) -> Vec<(SegmentManifest, bool)> {
+        let spool = self.spool(vehicle);
+        let mut out = Vec::new();
+        let Ok(entries) = std::fs::read_dir(spool.join("segments")) else {
+            return out;
+        };
+        for e in entries {
+            let p = e.unwrap().path();
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            if let Some(id) = name.strip_suffix(".manifest.pb") {
+                let Ok(bytes) = std::fs::read(&p) else {
+                    continue;
+                };
+                let m = SegmentManifest::decode(bytes.as_slice()).unwrap();
+                out.push((m, spool.join("acked").join(id).exists()));
+            }
+        }
+        out
+    }
+
+    /// Starts `rr-hub serve` on the rig's configuration.
+    pub fn start_hub(&self) -> Hub {
+        let mut child = Command::new(workspace_binary("rr-hub"))
+            .args(["serve", "--config"])
+            .arg(&self.hub_toml)
+            .env("RUST_LOG", "info,zenoh=warn")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let (tx, rx) = mpsc::channel();
+        let stderr = child.stderr.take().unwrap();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        Hub {
+            child,
+            rx,
+            log: Vec::new(),
+        }
+    }
+}
+
+/// A running `rr-hub serve` and its log.
+pub struct Hub {
+    /// The process.
+    pub child: Child,
+    rx: mpsc::Receiver<String>,
+    /// Every line it wrote so far.
+    pub log: Vec<String>,
+}
+
+impl Hub {
+    /// Waits for a log line containing any of `patterns`; returns it, or None at `timeout`.
+    pub fn wait_for(&mut self, patterns: &[&str], timeout: Duration) -> Option<String> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return None;
+            }
+            match self.rx.recv_timeout(left) {
+                Ok(line) => {
+                    self.log.push(line.clone());
+                    if patterns.iter().any(|p| line.contains(p)) {
+                        return Some(line);
+                    }
+                }
+                Err(mpsc::RecvTimeoutError::Timeout) => return None,
+                Err(mpsc::RecvTimeoutError::Disconnected) => return None,
+            }
+        }
+    }
+
+    /// `kill -9`.
+    pub fn kill9(mut self) {
+        self.child.kill().unwrap();
+        self.child.wait().unwrap();
+    }
+
+    /// SIGINT, and the exit status must be success.
+    pub fn stop(mut self) {
+        assert!(
+            Command::new("kill")
+                .args(["-INT", &self.child.id().to_string()])
+                .status()
+                .unwrap()
+                .success()
+        );
+        let status = self.child.wait().unwrap();
+        assert!(status.success(), "rr-hub exited with {status}");
+    }
+
+    /// The log so far, for failure messages.
+    pub fn text(&self) -> String {
+        self.log.join("\n")
+    }
+}
+
+/// Runs a workspace binary and parses its stdout as JSON; it must succeed.
+pub fn run_json(bin: &str, args: &[&str]) -> Value {
+    let out = Command::new(workspace_binary(bin))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{bin} {args:?}: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Runs a workspace binary; it must exit 0.
+pub fn run_ok(bin: &str, args: &[&str]) {
+    let out = Command::new(workspace_binary(bin))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{bin} {args:?}: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
