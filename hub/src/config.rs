@@ -236,4 +236,26 @@ mod tests {
         };
         assert!(none.validate().unwrap_err().to_string().contains("listen"));
     }
+
+    #[test]
+    fn deploy_hub_toml_parses_to_the_defaults() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/hub.toml");
+        let c = HubConfig::load(&path).unwrap();
+        c.validate().unwrap();
+        let defaults = HubConfig::new("/var/lib/rr-hub");
+        assert_eq!(c, defaults, "deploy/hub.toml must list the defaults");
+    }
+
+    #[test]
+    fn bad_fields_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("hub.toml");
+        std::fs::write(&p, "data_dir = \"d\"\n[labels]\nsnapshot_every_mi = 3\n").unwrap();
+        let e = HubConfig::load(&p).unwrap_err().to_string();
+        assert!(e.contains("snapshot_every_mi"), "{e}");
+        std::fs::write(&p, "data_dir = \"d\"\n[training]\nsteps = 0\n").unwrap();
+        let c = HubConfig::load(&p).unwrap();
+        assert_eq!(c.data_dir, dir.path().join("d"));
+        assert!(c.validate().unwrap_err().to_string().contains("steps"));
+    }
 }

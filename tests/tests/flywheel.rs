@@ -11,34 +11,16 @@ mod rig;
 
 use std::time::Duration;
 
-use rig::{Rig, run_json, run_ok};
+use rig::{Rig, finish_with_verdict, run_json, run_ok};
 use serde_json::Value;
 
 #[test]
 fn two_vehicles_feed_the_hub_which_labels_cuts_trains_gates_and_registers() {
     let rig = Rig::new(16.0, 4);
-    let mut hub = rig.start_hub();
-    let mut edges = rig.start_edges(120);
+    let hub = rig.start_hub();
+    let edges = rig.start_edges(120);
     // The hub's log tells when the version is gated; the registry is read after the stop.
-    let verdict = hub.wait_for(
-        &["VALIDATED", "REJECTED", "FAILED"],
-        Duration::from_secs(600),
-    );
-    for e in &mut edges {
-        let _ = e.kill();
-        let _ = e.wait();
-    }
-    let Some(verdict) = verdict else {
-        let log = hub.text();
-        hub.kill9();
-        panic!("no gate verdict within 10 min; hub log:\n{log}");
-    };
-    assert!(
-        !verdict.contains("FAILED"),
-        "training failed: {verdict}\n{}",
-        hub.text()
-    );
-    hub.stop();
+    finish_with_verdict(hub, edges, Duration::from_secs(600));
     let data = rig.data.to_str().unwrap();
 
     // The catalogue: both vehicles, every segment each spooled, one snapshot with a test split.

@@ -12,7 +12,7 @@ mod rig;
 use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 
-use rig::{Hub, Rig, run_json, run_ok};
+use rig::{Hub, Rig, finish_with_verdict, run_json, run_ok};
 
 /// SplitMix64: the kill delays, reproducible from the printed seed.
 struct Delays(u64);
@@ -94,7 +94,7 @@ fn kill_9_of_the_hub_during_ingest_labels_training_and_registration_loses_nothin
     // 20 steps: the job runs long enough (about a second a step) to be killed mid-way.
     let rig = Rig::new(16.0, 20);
     let mut hub = rig.start_hub();
-    let mut edges = rig.start_edges(300);
+    let edges = rig.start_edges(300);
     let started = Instant::now();
     let wait = |hub: &mut Hub, what: &[&str], secs: u64| {
         if hub.wait_for(what, Duration::from_secs(secs)).is_none() {
@@ -119,21 +119,7 @@ fn kill_9_of_the_hub_during_ingest_labels_training_and_registration_loses_nothin
     let d = delays.next_ms(500);
     hub = kill_at(&rig, hub, "after registration", d);
 
-    let verdict = hub.wait_for(
-        &["VALIDATED", "REJECTED", "FAILED"],
-        Duration::from_secs(300),
-    );
-    for e in &mut edges {
-        let _ = e.kill();
-        let _ = e.wait();
-    }
-    let Some(verdict) = verdict else {
-        let log = hub.text();
-        hub.kill9();
-        panic!("no gate verdict after the restarts; hub log:\n{log}");
-    };
-    assert!(!verdict.contains("FAILED"), "{verdict}\n{}", hub.text());
-    hub.stop();
+    finish_with_verdict(hub, edges, Duration::from_secs(300));
     eprintln!("done in {:.0} s", started.elapsed().as_secs_f64());
     check_whole(&rig, "at the end");
 

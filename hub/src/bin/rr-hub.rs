@@ -587,27 +587,10 @@ fn print_listing(s: &SegmentListing) {
     );
 }
 
-/// `YYYY-MM-DDTHH:MM:SS.mmmZ` of ns since the Unix epoch (civil-from-days, proleptic Gregorian).
+/// `YYYY-MM-DDTHH:MM:SS.mmmZ` of ns since the Unix epoch (UTC).
 fn utc(ns: u64) -> String {
-    let secs = ns / 1_000_000_000;
-    let ms = (ns % 1_000_000_000) / 1_000_000;
-    let days = (secs / 86_400) as i64;
-    let rem = secs % 86_400;
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let day = doy - (153 * mp + 2) / 5 + 1;
-    let month = if mp < 10 { mp + 3 } else { mp - 9 };
-    let year = yoe + era * 400 + i64::from(month <= 2);
-    format!(
-        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}.{ms:03}Z",
-        rem / 3600,
-        (rem / 60) % 60,
-        rem % 60
-    )
+    let t = std::time::UNIX_EPOCH + Duration::from_nanos(ns);
+    humantime::format_rfc3339_millis(t).to_string()
 }
 
 fn verify(data: &std::path::Path) -> Result<()> {

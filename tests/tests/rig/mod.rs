@@ -262,6 +262,29 @@ impl Hub {
     }
 }
 
+/// Waits for the hub's gate verdict on its first version, stops the agents, then stops the hub
+/// with SIGINT; the verdict must not be a failed training. Panics with the hub's log when no
+/// verdict comes within `timeout`.
+pub fn finish_with_verdict(mut hub: Hub, mut edges: Vec<Child>, timeout: Duration) -> String {
+    let verdict = hub.wait_for(&["VALIDATED", "REJECTED", "FAILED"], timeout);
+    for e in &mut edges {
+        let _ = e.kill();
+        let _ = e.wait();
+    }
+    let Some(verdict) = verdict else {
+        let log = hub.text();
+        hub.kill9();
+        panic!("no gate verdict within {timeout:?}; hub log:\n{log}");
+    };
+    assert!(
+        !verdict.contains("FAILED"),
+        "training failed: {verdict}\n{}",
+        hub.text()
+    );
+    hub.stop();
+    verdict
+}
+
 /// Runs a workspace binary and parses its stdout as JSON; it must succeed.
 pub fn run_json(bin: &str, args: &[&str]) -> Value {
     let out = Command::new(workspace_binary(bin))
