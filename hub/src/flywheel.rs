@@ -58,6 +58,10 @@ pub struct TrainReply {
     pub snapshot: String,
 }
 
+/// The hub's queryable listing the training jobs (reply: a JSON array of
+/// [`crate::scheduler::JobRecord`], newest last), for operators while the hub runs.
+pub const JOBS_KEY: &str = "hub/ops/jobs";
+
 /// The actor the flywheel's alias moves are recorded under.
 pub const FLYWHEEL_ACTOR: &str = "rr-hub";
 
@@ -313,7 +317,18 @@ impl Flywheel {
                 JobEvent::Started { id, attempt, .. } => {
                     tracing::info!(job = %id, attempt, "flywheel: training started");
                 }
-                JobEvent::Progress { .. } => {}
+                JobEvent::Progress { id, progress } => {
+                    tracing::info!(
+                        job = %id,
+                        step = progress.step,
+                        steps = progress.steps,
+                        loss = progress.loss,
+                        "flywheel: training {id}: step {}/{}{}",
+                        progress.step,
+                        progress.steps,
+                        progress.loss.map(|l| format!(", loss {l:.4}")).unwrap_or_default()
+                    );
+                }
             }
         }
         Ok(report)

@@ -11,16 +11,37 @@ mod rig;
 
 use std::time::Duration;
 
-use rig::{Rig, finish_with_verdict, run_json, run_ok};
+use rig::{Rig, run_json, run_ok, wait_for_verdict};
 use serde_json::Value;
 
 #[test]
 fn two_vehicles_feed_the_hub_which_labels_cuts_trains_gates_and_registers() {
     let rig = Rig::new(16.0, 4);
-    let hub = rig.start_hub();
-    let edges = rig.start_edges(120);
+    let mut hub = rig.start_hub();
+    let mut edges = rig.start_edges(120);
     // The hub's log tells when the version is gated; the registry is read after the stop.
-    finish_with_verdict(hub, edges, Duration::from_secs(600));
+    wait_for_verdict(&mut hub, &mut edges, Duration::from_secs(600));
+
+    // While the hub runs, an operator sees the job with its progress, and asks for training.
+    let jobs = run_json("rr-hub", &["jobs", "--json", "--connect", &rig.endpoint]);
+    let job = &jobs.as_array().unwrap()[0];
+    assert_eq!(job["id"], "job-000001", "{jobs}");
+    assert_eq!(job["status"]["state"], "succeeded", "{jobs}");
+    assert_eq!(job["progress"]["step"], 4, "{jobs}");
+    assert_eq!(job["progress"]["steps"], 4, "{jobs}");
+    let out = std::process::Command::new(rr_tests::workspace_binary("rr-hub"))
+        .args(["train", "--connect", &rig.endpoint])
+        .args(["--actor", "tester", "--reason", "retrain on demand"])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{said}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(said.contains("job-000002") && said.contains("v2"), "{said}");
+    hub.stop();
     let data = rig.data.to_str().unwrap();
 
     // The catalogue: both vehicles, every segment each spooled, one snapshot with a test split.
@@ -58,7 +79,10 @@ fn two_vehicles_feed_the_hub_which_labels_cuts_trains_gates_and_registers() {
     let reg = reg.to_str().unwrap();
     let list = run_json("rr-registry", &["--dir", reg, "list", "--json"]);
     let versions = list.as_array().unwrap();
-    assert_eq!(versions.len(), 1, "{list}");
+    // v1 from the snapshot; v2, the operator's, begun and queued (the stop requeued its job).
+    assert_eq!(versions.len(), 2, "{list}");
+    assert_eq!(versions[1]["status"]["state"], "training", "{list}");
+    assert_eq!(versions[1]["dataset_snapshot"], snapshot_id, "{list}");
     let v = &versions[0];
     assert_eq!(v["dataset_snapshot"], snapshot_id);
     // The registered weights are the job's, content-addressed.

@@ -92,6 +92,15 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Lists a running hub's training jobs (status, attempts, progress, the log's path).
+    Jobs {
+        /// The hub's Zenoh endpoint.
+        #[arg(long, default_value = DEFAULT_LISTEN)]
+        connect: String,
+        /// JSON (the job records) instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Asks a running hub to train now (on the newest snapshot unless --snapshot is given).
     Train {
         /// The hub's Zenoh endpoint.
@@ -164,6 +173,7 @@ fn main() -> Result<()> {
         Command::Verify { data } => verify(&data),
         Command::Reindex { data } => reindex(&data),
         Command::Catalogue { data, json } => catalogue(&data, json),
+        Command::Jobs { connect, json } => jobs(&connect, json),
         Command::Train {
             connect,
             snapshot,
@@ -246,8 +256,11 @@ fn serve(config: HubConfig) -> Result<()> {
             zid = %session.zid(),
             "rr-hub serving"
         );
-        let _train = match &flywheel {
-            Some(f) => Some(serve_train_requests(&session, f.clone()).await?),
+        let _queryables = match &flywheel {
+            Some(f) => Some((
+                serve_train_requests(&session, f.clone()).await?,
+                serve_job_list(&session, f.clone()).await?,
+            )),
             None => None,
         };
         let ingest = Ingest::new(session.clone(), store, config.ingest.clone())?
@@ -398,6 +411,119 @@ async fn serve_train_requests(
     Ok(q)
 }
 
+/// Serves [`hub::flywheel::JOBS_KEY`]: the job records as JSON.
+async fn serve_job_list(
+    session: &zenoh::Session,
+    flywheel: Arc<Flywheel>,
+) -> Result<zenoh::query::Queryable<()>> {
+    let q = session
+        .declare_queryable(hub::flywheel::JOBS_KEY)
+        .callback(move |query| {
+            let flywheel = flywheel.clone();
+            tokio::task::spawn(async move {
+                let answer = tokio::task::spawn_blocking(move || {
+                    let jobs = flywheel.scheduler().list().map_err(|e| e.to_string())?;
+                    serde_json::to_vec(&jobs).map_err(|e| e.to_string())
+                })
+                .await
+                .unwrap_or_else(|e| Err(format!("the request failed: {e}")));
+                let key = query.key_expr().clone();
+                let sent = match answer {
+                    Ok(bytes) => query.reply(key, bytes).await,
+                    Err(msg) => query.reply_err(msg).await,
+                };
+                if let Err(e) = sent {
+                    tracing::warn!("cannot answer a job listing: {e}");
+                }
+            });
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("declare the queryable {}: {e}", hub::flywheel::JOBS_KEY))?;
+    Ok(q)
+}
+
+/// One query to a running hub at `connect`: the reply's bytes, or the hub's error message.
+fn ask_hub(connect: &str, key: &str, payload: Option<Vec<u8>>) -> Result<Vec<u8>> {
+    let section = edge::config::ZenohSection {
+        mode: edge::config::ZenohMode::Client,
+        connect: vec![connect.to_string()],
+        listen: Vec::new(),
+        multicast_scouting: false,
+        config_file: None,
+    };
+    let zconfig = edge::transport::zenoh_config(&section).context("--connect")?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("start the async runtime")?;
+    runtime.block_on(async {
+        let session = zenoh::open(zconfig)
+            .await
+            .map_err(|e| anyhow::anyhow!("cannot reach the hub at {connect}: {e}"))?;
+        let mut get = session.get(key).timeout(Duration::from_secs(30));
+        if let Some(p) = payload {
+            get = get.payload(p);
+        }
+        let replies = get
+            .await
+            .map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;
+        let reply = replies.recv_async().await.map_err(|_| {
+            anyhow::anyhow!(
+                "no hub answered {key} at {connect} within 30 s; is `rr-hub serve` running with its flywheel?"
+            )
+        })?;
+        let out = match reply.result() {
+            Ok(sample) => Ok(sample.payload().to_bytes().to_vec()),
+            Err(e) => Err(anyhow::anyhow!(
+                "the hub refused: {}",
+                String::from_utf8_lossy(&e.payload().to_bytes())
+            )),
+        };
+        let _ = session.close().await;
+        out
+    })
+}
+
+fn jobs(connect: &str, json: bool) -> Result<()> {
+    let bytes = ask_hub(connect, hub::flywheel::JOBS_KEY, None)?;
+    let jobs: Vec<hub::scheduler::JobRecord> =
+        serde_json::from_slice(&bytes).context("the hub's job list")?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&jobs)?);
+        return Ok(());
+    }
+    println!("| job | status | snapshot | version | attempts | progress | trigger |");
+    println!("|---|---|---|---|---:|---|---|");
+    for j in &jobs {
+        let progress = j.progress.as_ref().map_or_else(
+            || "-".to_string(),
+            |p| {
+                format!(
+                    "{}/{}{}",
+                    p.step,
+                    p.steps,
+                    p.loss.map(|l| format!(" loss {l:.4}")).unwrap_or_default()
+                )
+            },
+        );
+        let trigger = match &j.spec.trigger {
+            hub::scheduler::Trigger::Snapshot { .. } => "snapshot".to_string(),
+            hub::scheduler::Trigger::Operator { actor, reason } => format!("{actor}: {reason}"),
+        };
+        println!(
+            "| {} | {} | {} | {} | {} | {progress} | {trigger} |",
+            j.id,
+            j.status.name(),
+            &j.spec.snapshot[..12.min(j.spec.snapshot.len())],
+            j.spec.version.as_deref().unwrap_or("-"),
+            j.attempts.len(),
+        );
+    }
+    println!("{} jobs; logs: <data>/jobs/<job>/log.txt", jobs.len());
+    Ok(())
+}
+
 fn reindex(data: &std::path::Path) -> Result<()> {
     let (store, _) = Store::open(data)
         .with_context(|| format!("--data {} (is the hub running?)", data.display()))?;
@@ -507,47 +633,17 @@ fn train(connect: &str, snapshot: Option<String>, actor: &str, reason: &str) -> 
         actor: actor.to_string(),
         reason: reason.to_string(),
     };
-    let section = edge::config::ZenohSection {
-        mode: edge::config::ZenohMode::Client,
-        connect: vec![connect.to_string()],
-        listen: Vec::new(),
-        multicast_scouting: false,
-        config_file: None,
-    };
-    let zconfig = edge::transport::zenoh_config(&section).context("--connect")?;
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .context("start the async runtime")?;
-    runtime.block_on(async {
-        let session = zenoh::open(zconfig)
-            .await
-            .map_err(|e| anyhow::anyhow!("cannot reach the hub at {connect}: {e}"))?;
-        let replies = session
-            .get(hub::flywheel::TRAIN_KEY)
-            .payload(serde_json::to_vec(&req)?)
-            .timeout(Duration::from_secs(30))
-            .await
-            .map_err(|e| anyhow::anyhow!("query {}: {e}", hub::flywheel::TRAIN_KEY))?;
-        let reply = replies.recv_async().await.map_err(|_| {
-            anyhow::anyhow!("no hub answered at {connect} within 30 s; is `rr-hub serve` running with its flywheel?")
-        })?;
-        match reply.result() {
-            Ok(sample) => {
-                let r: hub::flywheel::TrainReply =
-                    serde_json::from_slice(&sample.payload().to_bytes())
-                        .context("the hub's reply")?;
-                println!("queued {} for {} on snapshot {}", r.job, r.version, r.snapshot);
-            }
-            Err(e) => {
-                let msg = String::from_utf8_lossy(&e.payload().to_bytes()).to_string();
-                anyhow::bail!("the hub refused: {msg}");
-            }
-        }
-        let _ = session.close().await;
-        anyhow::Ok(())
-    })
+    let bytes = ask_hub(
+        connect,
+        hub::flywheel::TRAIN_KEY,
+        Some(serde_json::to_vec(&req)?),
+    )?;
+    let r: hub::flywheel::TrainReply = serde_json::from_slice(&bytes).context("the hub's reply")?;
+    println!(
+        "queued {} for {} on snapshot {}",
+        r.job, r.version, r.snapshot
+    );
+    Ok(())
 }
 
 fn ls(data: &std::path::Path, json: bool) -> Result<()> {

@@ -262,18 +262,18 @@ impl Hub {
     }
 }
 
-/// Waits for the hub's gate verdict on its first version, stops the agents, then stops the hub
-/// with SIGINT; the verdict must not be a failed training. Panics with the hub's log when no
-/// verdict comes within `timeout`.
-pub fn finish_with_verdict(mut hub: Hub, mut edges: Vec<Child>, timeout: Duration) -> String {
+/// Waits for the hub's gate verdict on its first version and stops the agents; the verdict must
+/// not be a failed training. Kills the hub and panics with its log when no verdict comes within
+/// `timeout`.
+pub fn wait_for_verdict(hub: &mut Hub, edges: &mut [Child], timeout: Duration) -> String {
     let verdict = hub.wait_for(&["VALIDATED", "REJECTED", "FAILED"], timeout);
-    for e in &mut edges {
+    for e in edges.iter_mut() {
         let _ = e.kill();
         let _ = e.wait();
     }
     let Some(verdict) = verdict else {
         let log = hub.text();
-        hub.kill9();
+        let _ = hub.child.kill();
         panic!("no gate verdict within {timeout:?}; hub log:\n{log}");
     };
     assert!(
@@ -281,6 +281,12 @@ pub fn finish_with_verdict(mut hub: Hub, mut edges: Vec<Child>, timeout: Duratio
         "training failed: {verdict}\n{}",
         hub.text()
     );
+    verdict
+}
+
+/// [`wait_for_verdict`], then the hub is stopped with SIGINT.
+pub fn finish_with_verdict(mut hub: Hub, mut edges: Vec<Child>, timeout: Duration) -> String {
+    let verdict = wait_for_verdict(&mut hub, &mut edges, timeout);
     hub.stop();
     verdict
 }
