@@ -717,7 +717,7 @@ pub fn decide(
                 ),
                 HeadlineMetric::HazardF1 => (p.map(|v| v - t.hazard_f1_absolute), Bound::AtLeast),
             };
-            checks.push(make_check(CheckSpec {
+            let mut check = make_check(CheckSpec {
                 name: format!("{} vs production", metric.label(range)),
                 metric: Some(metric),
                 candidate: candidate.value(metric),
@@ -725,7 +725,20 @@ pub fn decide(
                 reference: p,
                 limit,
                 bound,
-            }));
+            });
+            // A split without hazards in the range leaves F1 undefined for both models: there
+            // is nothing to regress on, so the check does not apply (it never passes when only
+            // one of the two is unmeasured).
+            if metric == HeadlineMetric::HazardF1
+                && candidate.value(metric).is_none()
+                && p.is_none()
+            {
+                check.passed = true;
+                check.note = Some(
+                    "not applicable: no hazards in the range on this split for either model".into(),
+                );
+            }
+            checks.push(check);
         }
     }
     let validated = checks.iter().all(|c| c.passed);
@@ -1560,6 +1573,29 @@ mod tests {
             .collect();
         assert_eq!(xr.len(), 2);
         assert!(xr.iter().all(|c| c.passed));
+    }
+
+    #[test]
+    fn hazard_f1_unmeasured_for_both_models_does_not_apply_but_for_one_it_fails() {
+        let cfg = GateConfig::default();
+        let xracer = metrics(0.050, 0.90, None);
+        let production = metrics(0.030, 0.60, None);
+        let candidate = metrics(0.029, 0.59, None);
+        let d = decide(&cfg, &candidate, &xracer, Some(&production));
+        assert!(d.validated, "{}", d.reason);
+        let f1 = d
+            .checks
+            .iter()
+            .find(|c| c.name.starts_with("hazard F1") && c.reference_name == "production")
+            .unwrap();
+        assert!(f1.passed);
+        assert!(f1.note.as_deref().unwrap().contains("not applicable"));
+        // Production measured, the candidate not: that is a failure, never a pass.
+        let production = metrics(0.030, 0.60, Some(0.7));
+        let d = decide(&cfg, &candidate, &xracer, Some(&production));
+        assert!(!d.validated);
+        assert_eq!(failed(&d).len(), 1, "{:?}", failed(&d));
+        assert!(failed(&d)[0].starts_with("hazard F1"));
     }
 
     #[test]
