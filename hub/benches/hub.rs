@@ -16,33 +16,21 @@
 //! `RR_BENCH_INGEST_MB` sets the ingest volume (default 512 MB).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+#[path = "../tests/common/mod.rs"]
+mod common;
+
 use std::io::Write;
 use std::path::Path;
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use edge::config::{ZenohMode, ZenohSection};
-use edge::keys::VehicleKeys;
-use edge::spool::{SpoolConfig, Spooler};
-use edge::upload::{AckRequest, AckSink, SharedView, UploadService, UploadView, apply_ack};
-use gridmap::recording::RecordingReader;
-use hub::catalogue::{CATALOGUE_DIR, Catalogue, SegmentRecord};
+use edge::spool::SpoolConfig;
 use hub::ingest::{Ingest, IngestConfig};
 use hub::labels::{LabelConfig, Labeller};
-use hub::store::{PartVerdict, Store};
-use rr_proto::foxglove::CompressedImage;
 
-fn noise(n: usize, seed: u64) -> Vec<u8> {
-    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 24) as u8
-        })
-        .collect()
-}
+use common::{
+    RunningIngest, Vehicle, hub_session, ingest_pending, local_endpoint, merged_messages, noise,
+    open_store_and_catalogue, spool_images, spool_messages, spooled_drive,
+};
 
 /// Sequential write speed of the disk under `dir`, MB/s.
 fn disk_write_mb_s(dir: &Path, bytes: usize) -> f64 {
@@ -59,16 +47,6 @@ fn disk_write_mb_s(dir: &Path, bytes: usize) -> f64 {
     bytes as f64 / secs / 1e6
 }
 
-fn section(listen: Vec<String>, connect: Vec<String>) -> ZenohSection {
-    ZenohSection {
-        mode: ZenohMode::Peer,
-        connect,
-        listen,
-        multicast_scouting: false,
-        config_file: None,
-    }
-}
-
 /// Ingest throughput of `total_mb` of segments over Zenoh on localhost, MB/s and segments.
 fn ingest_mb_s(dir: &Path, total_mb: usize) -> (f64, usize) {
     let spool_dir = dir.join("vehicle-spool");
@@ -80,22 +58,12 @@ fn ingest_mb_s(dir: &Path, total_mb: usize) -> (f64, usize) {
         quota_bytes: 64 << 30,
         ..SpoolConfig::new(&spool_dir, "bench-car", "b1")
     };
-    let (mut spool, _) = Spooler::open(config).unwrap();
-    let t0 = 1_800_000_000_000_000_000u64;
     let payload = noise(1_000_000, 3);
-    for i in 0..total_mb as u64 {
+    let spool = spool_images(config, 1_800_000_000_000_000_000, total_mb as u64, |i| {
         let mut data = payload.clone();
         data[..8].copy_from_slice(&i.to_le_bytes());
-        let t = t0 + i * 100_000_000;
-        let image = CompressedImage {
-            timestamp: Some(rr_proto::timestamp_from_nanos(t)),
-            frame_id: "cam".into(),
-            data,
-            format: "jpeg".into(),
-        };
-        spool.write("/camera/front/image", t, &image).unwrap();
-    }
-    spool.finalise_open().unwrap();
+        data
+    });
     let total_bytes: u64 = spool.pending().map(|s| s.manifest.size_bytes).sum();
     let segments = spool.pending().count();
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -104,40 +72,11 @@ fn ingest_mb_s(dir: &Path, total_mb: usize) -> (f64, usize) {
         .build()
         .unwrap();
     let secs = runtime.block_on(async {
-        let spool = Arc::new(Mutex::new(spool));
-        let view: SharedView = Arc::new(Mutex::new(UploadView::of(&spool.lock().unwrap())));
-        let ack: AckSink = {
-            let (spool, view) = (spool.clone(), view.clone());
-            Arc::new(move |req: AckRequest| {
-                let mut spool = spool.lock().unwrap();
-                let outcome = apply_ack(&mut spool, &req.segment_id, &req.sha256);
-                *view.lock().unwrap() = UploadView::of(&spool);
-                let _ = req.reply.send(outcome);
-                true
-            })
-        };
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        let endpoint = format!("tcp/127.0.0.1:{port}");
-        let hub_session = zenoh::open(
-            edge::transport::zenoh_config(&section(vec![endpoint.clone()], vec![])).unwrap(),
-        )
-        .await
-        .unwrap();
-        let vehicle_session =
-            zenoh::open(edge::transport::zenoh_config(&section(vec![], vec![endpoint])).unwrap())
-                .await
-                .unwrap();
-        let keys = VehicleKeys::new("bench-car");
-        let upload = UploadService::start(&vehicle_session, &keys, "bench-car", view, ack)
-            .await
-            .unwrap();
-        let (store, _) = Store::open(&data).unwrap();
-        let store = Arc::new(store);
-        let catalogue = Arc::new(Catalogue::open(data.join(CATALOGUE_DIR)).unwrap());
+        let endpoint = local_endpoint();
+        let hub_session = hub_session(&endpoint).await;
+        // Online only once the ingest runs, so that the clock starts with the vehicle.
+        let mut vehicle = Vehicle::serve(spool, "bench-car", &endpoint).await;
+        let (store, catalogue) = open_store_and_catalogue(&data);
         let config = IngestConfig {
             hub_id: "bench-hub".into(),
             poll_interval_ms: 50,
@@ -146,18 +85,10 @@ fn ingest_mb_s(dir: &Path, total_mb: usize) -> (f64, usize) {
         let ingest = Ingest::new(hub_session.clone(), store.clone(), config)
             .unwrap()
             .with_catalogue(catalogue.clone());
-        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-        let runner = {
-            let ingest = ingest.clone();
-            tokio::spawn(async move { ingest.run(stop_rx).await })
-        };
+        let runner = RunningIngest::spawn(&ingest);
         let started = Instant::now();
-        let _alive = vehicle_session
-            .liveliness()
-            .declare_token(keys.alive())
-            .await
-            .unwrap();
-        while spool.lock().unwrap().pending().next().is_some() {
+        vehicle.go_online().await;
+        while !vehicle.pending().is_empty() {
             assert!(
                 started.elapsed() < Duration::from_secs(600),
                 "ingest did not finish in 10 min"
@@ -167,10 +98,8 @@ fn ingest_mb_s(dir: &Path, total_mb: usize) -> (f64, usize) {
         let secs = started.elapsed().as_secs_f64();
         assert_eq!(ingest.stats().bytes_fetched, total_bytes);
         assert_eq!(catalogue.totals().unwrap().segments, segments);
-        stop_tx.send(true).unwrap();
-        let _ = runner.await;
-        drop(upload);
-        vehicle_session.close().await.unwrap();
+        runner.stop().await;
+        vehicle.stop().await;
         hub_session.close().await.unwrap();
         secs
     });
@@ -186,57 +115,16 @@ struct LabelRate {
 
 /// Labels a simulated `cpu` drive of `seconds` from its raw segments.
 fn label_rate(dir: &Path, seconds: f64) -> LabelRate {
-    let sensors = dir.join("label-drive.mcap");
-    rr_tests::record_small_drive(&sensors, 5, seconds).unwrap();
-    let maps = dir.join("label-xracer.mcap");
-    xracer::recording::run_recording(
-        &sensors,
-        &maps,
-        xracer::XRacerConfig::cpu(),
-        "cpu",
-        "bench-car",
-        |_| {},
-    )
-    .unwrap();
-    let mut all = Vec::new();
-    for p in [&sensors, &maps] {
-        let r = RecordingReader::open(p).unwrap();
-        all.extend(r.messages().map(Result::unwrap));
-    }
-    all.sort_by_key(|m| m.log_time_ns);
+    let drive = dir.join("label-drive");
+    std::fs::create_dir_all(&drive).unwrap();
     let config = SpoolConfig {
         max_segment_duration_ns: 60_000_000_000,
         ..SpoolConfig::new(dir.join("label-spool"), "bench-car", "l1")
     };
-    let (mut spool, _) = Spooler::open(config).unwrap();
-    for m in &all {
-        spool
-            .write_raw(&m.topic, &m.schema_name, m.log_time_ns, &m.data)
-            .unwrap();
-    }
-    spool.finalise_open().unwrap();
+    let (spool, _) = spooled_drive(&drive, 5, seconds, config);
     let data = dir.join("hub-labels");
-    let (store, _) = Store::open(&data).unwrap();
-    let store = Arc::new(store);
-    let catalogue = Arc::new(Catalogue::open(data.join(CATALOGUE_DIR)).unwrap());
-    let mut segments = 0;
-    for s in spool.pending() {
-        let m = &s.manifest;
-        let bytes = std::fs::read(&s.path).unwrap();
-        let mut part = store
-            .open_part("bench-car", &m.segment_id, m.size_bytes)
-            .unwrap();
-        part.append(&bytes).unwrap();
-        drop(part);
-        assert!(matches!(
-            store.store_part("bench-car", m).unwrap(),
-            PartVerdict::Stored(_)
-        ));
-        catalogue
-            .record_segment(&SegmentRecord::from_manifest(m, 0))
-            .unwrap();
-        segments += 1;
-    }
+    let (store, catalogue) = open_store_and_catalogue(&data);
+    let segments = ingest_pending(&spool, &store, &catalogue, 0);
     let labeller = Labeller::new(
         store,
         catalogue,
@@ -270,23 +158,12 @@ fn vehicle_mb_s(dir: &Path) -> f64 {
     }
     .record(&drive, |_| {})
     .unwrap();
-    let reader = RecordingReader::open(&drive).unwrap();
-    let msgs: Vec<_> = reader
-        .messages()
-        .map(Result::unwrap)
-        .filter(|m| !m.topic.starts_with("/truth/"))
-        .collect();
+    let mut msgs = merged_messages(&[&drive]);
+    msgs.retain(|m| !m.topic.starts_with("/truth/"));
     let first = msgs.iter().map(|m| m.log_time_ns).min().unwrap();
     let last = msgs.iter().map(|m| m.log_time_ns).max().unwrap();
     let span_s = (last - first) as f64 * 1e-9 + 0.1;
-    let (mut spool, _) =
-        Spooler::open(SpoolConfig::new(dir.join("paper-spool"), "p", "p1")).unwrap();
-    for m in &msgs {
-        spool
-            .write_raw(&m.topic, &m.schema_name, m.log_time_ns, &m.data)
-            .unwrap();
-    }
-    spool.finalise_open().unwrap();
+    let spool = spool_messages(SpoolConfig::new(dir.join("paper-spool"), "p", "p1"), &msgs);
     let bytes: u64 = spool.pending().map(|s| s.manifest.size_bytes).sum();
     bytes as f64 / span_s / 1e6
 }

@@ -9,37 +9,21 @@ mod common;
 
 use std::collections::BTreeSet;
 use std::io::Write;
-use std::path::Path;
-use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use edge::config::{ZenohMode, ZenohSection};
-use edge::keys::VehicleKeys;
-use edge::spool::{SpoolConfig, Spooler};
-use edge::upload::{AckRequest, AckSink, SharedView, UploadService, UploadView, apply_ack};
 use hub::catalogue::Catalogue;
 use hub::ingest::{Ingest, IngestConfig};
 use hub::store::Store;
-use rr_proto::foxglove::CompressedImage;
 use rr_proto::roadrunner::v1::SegmentManifest;
-use zenoh::Session;
-use zenoh::liveliness::LivelinessToken;
 
-use common::{T0, free_port, noise};
+use common::{
+    RunningIngest, Vehicle, hub_session, local_endpoint, open_store_and_catalogue,
+    spool_small_segments,
+};
 
 const DEADLINE: Duration = Duration::from_secs(20);
 const POLL_MS: u64 = 100;
-
-fn section(listen: Vec<String>, connect: Vec<String>) -> ZenohSection {
-    ZenohSection {
-        mode: ZenohMode::Peer,
-        connect,
-        listen,
-        multicast_scouting: false,
-        config_file: None,
-    }
-}
 
 /// Everything the hub logs, as text (the test's own subscriber).
 #[derive(Clone, Default)]
@@ -63,92 +47,6 @@ impl LogSink {
             .filter(|l| l.contains(needle))
             .map(str::to_string)
             .collect()
-    }
-}
-
-/// A vehicle as the edge agent runs it: a spool of finalised segments served by the edge's
-/// upload service, online through its liveliness token.
-struct Vehicle {
-    spool: Arc<Mutex<Spooler>>,
-    upload: UploadService,
-    session: Session,
-    _alive: LivelinessToken,
-}
-
-impl Vehicle {
-    /// Spools `images` incompressible 100 kB images (segments rotate at 600 kB) and serves them.
-    async fn start(dir: &Path, id: &str, images: u64, seed: u64, endpoint: &str) -> Self {
-        let config = SpoolConfig {
-            max_segment_bytes: 600_000,
-            quota_bytes: 1 << 30,
-            ..SpoolConfig::new(dir, id, "d1")
-        };
-        let (mut spool, _) = Spooler::open(config).unwrap();
-        for i in 0..images {
-            let t = T0 + i * 100_000_000;
-            let image = CompressedImage {
-                timestamp: Some(rr_proto::timestamp_from_nanos(t)),
-                frame_id: "cam".into(),
-                data: noise(100_000, seed + i),
-                format: "jpeg".into(),
-            };
-            spool.write("/camera/front/image", t, &image).unwrap();
-        }
-        spool.finalise_open().unwrap();
-        let spool = Arc::new(Mutex::new(spool));
-        let view: SharedView = Arc::new(Mutex::new(UploadView::of(&spool.lock().unwrap())));
-        let ack: AckSink = {
-            let (spool, view) = (spool.clone(), view.clone());
-            Arc::new(move |req: AckRequest| {
-                let mut spool = spool.lock().unwrap();
-                let outcome = apply_ack(&mut spool, &req.segment_id, &req.sha256);
-                *view.lock().unwrap() = UploadView::of(&spool);
-                let _ = req.reply.send(outcome);
-                true
-            })
-        };
-        let session = zenoh::open(
-            edge::transport::zenoh_config(&section(vec![], vec![endpoint.to_string()])).unwrap(),
-        )
-        .await
-        .unwrap();
-        let keys = VehicleKeys::new(id);
-        let upload = UploadService::start(&session, &keys, id, view, ack)
-            .await
-            .unwrap();
-        let alive = session
-            .liveliness()
-            .declare_token(keys.alive())
-            .await
-            .unwrap();
-        Self {
-            spool,
-            upload,
-            session,
-            _alive: alive,
-        }
-    }
-
-    fn manifests(&self) -> Vec<SegmentManifest> {
-        let spool = self.spool.lock().unwrap();
-        spool.segments().map(|s| s.manifest.clone()).collect()
-    }
-
-    fn pending(&self) -> Vec<String> {
-        let spool = self.spool.lock().unwrap();
-        spool
-            .pending()
-            .map(|s| s.manifest.segment_id.clone())
-            .collect()
-    }
-
-    fn served(&self) -> (u64, u64, u64) {
-        let c = &self.upload.counters;
-        (
-            c.chunks_served.load(Ordering::Relaxed),
-            c.bytes_served.load(Ordering::Relaxed),
-            c.acks.load(Ordering::Relaxed),
-        )
     }
 }
 
@@ -207,21 +105,18 @@ async fn a_full_disk_leaves_its_segment_unacknowledged_and_the_hub_serving() {
 
     let spools = tempfile::tempdir().unwrap();
     let data = tempfile::tempdir().unwrap();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let hub_session = zenoh::open(
-        edge::transport::zenoh_config(&section(vec![endpoint.clone()], vec![])).unwrap(),
-    )
-    .await
-    .unwrap();
-    let a = Vehicle::start(&spools.path().join("a"), "veh-a", 10, 0, &endpoint).await;
-    let b = Vehicle::start(&spools.path().join("b"), "veh-b", 5, 1000, &endpoint).await;
+    let endpoint = local_endpoint();
+    let hub_session = hub_session(&endpoint).await;
+    // The vehicles as the edge agent runs them: 100 kB images, segments rotate at 600 kB.
+    let spool_a = spool_small_segments(&spools.path().join("a"), "veh-a", 10, 0);
+    let a = Vehicle::start(spool_a, "veh-a", &endpoint).await;
+    let spool_b = spool_small_segments(&spools.path().join("b"), "veh-b", 5, 1000);
+    let b = Vehicle::start(spool_b, "veh-b", &endpoint).await;
     let (seg_a, seg_b) = (a.manifests(), b.manifests());
     assert_eq!((seg_a.len(), seg_b.len()), (2, 1), "{seg_a:?} {seg_b:?}");
     let (full, a2, b1) = (&seg_a[0], &seg_a[1], &seg_b[0]);
 
-    let (store, _) = Store::open(data.path()).unwrap();
-    let store = Arc::new(store);
-    let catalogue = Arc::new(Catalogue::open(data.path().join("catalogue.sled")).unwrap());
+    let (store, catalogue) = open_store_and_catalogue(data.path());
     // The oldest segment of veh-a is the one the disk has no room for: its part is where the
     // store writes it, and every write there fails in the kernel with ENOSPC.
     let part = store.part_path("veh-a", &full.segment_id).unwrap();
@@ -236,11 +131,7 @@ async fn a_full_disk_leaves_its_segment_unacknowledged_and_the_hub_serving() {
     let ingest = Ingest::new(hub_session.clone(), store.clone(), config)
         .unwrap()
         .with_catalogue(catalogue.clone());
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let runner = {
-        let ingest = ingest.clone();
-        tokio::spawn(async move { ingest.run(stop_rx).await })
-    };
+    let runner = RunningIngest::spawn(&ingest);
 
     // 1. While the disk is full: the other segment of veh-a (offered after the one that fails)
     // and veh-b's are stored and acknowledged.
@@ -395,15 +286,9 @@ async fn a_full_disk_leaves_its_segment_unacknowledged_and_the_hub_serving() {
     );
     assert_eq!(log.lines_with("No space left on device").len(), 1);
 
-    stop_tx.send(true).unwrap();
-    tokio::time::timeout(Duration::from_secs(10), runner)
-        .await
-        .expect("the ingest stops within 10 s")
-        .unwrap()
-        .unwrap();
+    runner.stop().await;
     for v in [a, b] {
-        drop(v.upload);
-        v.session.close().await.unwrap();
+        v.stop().await;
     }
     hub_session.close().await.unwrap();
 }

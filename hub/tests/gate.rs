@@ -4,6 +4,8 @@
 //! prediction sets are cached, and bad input is a clear error.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -43,19 +45,7 @@ fn fixture() -> &'static Fixture {
         let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("gate-tests");
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
-        let seed = 31;
-        let sensors = dir.join("drive.mcap");
-        rr_tests::record_small_drive(&sensors, seed, 4.0).unwrap();
-        let maps = dir.join("xracer.mcap");
-        xracer::recording::run_recording(
-            &sensors,
-            &maps,
-            xracer::XRacerConfig::cpu(),
-            "cpu",
-            "test-vehicle",
-            |_| {},
-        )
-        .unwrap();
+        let (sensors, maps) = common::drive_with_maps(&dir, 31, 4.0, "test-vehicle");
         let root = dir.join("store");
         let input = DriveInput {
             sensors,
@@ -297,7 +287,7 @@ fn bad_input_is_a_clear_error() {
     std::fs::write(junk.join("weights.safetensors"), bytes).unwrap();
     let mut manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(junk.join("manifest.json")).unwrap()).unwrap();
-    manifest["weights_sha256"] = sha256_hex(bytes).into();
+    manifest["weights_sha256"] = common::sha256_hex(bytes).into();
     std::fs::write(junk.join("manifest.json"), manifest.to_string()).unwrap();
     let err = g
         .evaluate(&f.root, &f.test_id, &f.untrained, Some(&junk))
@@ -350,12 +340,4 @@ fn copy_artifact(from: &Path, to: &Path) {
     for name in ["manifest.json", "weights.safetensors"] {
         std::fs::copy(from.join(name), to.join(name)).unwrap();
     }
-}
-
-fn sha256_hex(bytes: &[u8]) -> String {
-    use sha2::Digest;
-    sha2::Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
 }

@@ -9,7 +9,6 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use edge::config::{ZenohMode, ZenohSection};
 use edge::keys::VehicleKeys;
 use hub::ingest::{Ingest, IngestConfig};
 use hub::store::Store;
@@ -17,24 +16,9 @@ use prost::Message;
 use rr_proto::roadrunner::v1::{SegmentAck, SegmentIndex, SegmentManifest};
 use zenoh::Session;
 
-use common::{free_port, make_segment};
+use common::{RunningIngest, hub_session, local_endpoint, make_segment, vehicle_session};
 
 const DEADLINE: Duration = Duration::from_secs(30);
-
-fn section(listen: Vec<String>, connect: Vec<String>) -> ZenohSection {
-    ZenohSection {
-        mode: ZenohMode::Peer,
-        connect,
-        listen,
-        multicast_scouting: false,
-        config_file: None,
-    }
-}
-
-async fn open(section: &ZenohSection) -> Session {
-    let config = edge::transport::zenoh_config(section).unwrap();
-    zenoh::open(config).await.unwrap()
-}
 
 /// What the in-process vehicle serves and saw.
 #[derive(Default)]
@@ -201,10 +185,9 @@ async fn the_hub_stores_each_segment_once_resumes_quarantines_and_refuses() {
             .unwrap();
     }
 
-    let port = free_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let hub_session = open(&section(vec![endpoint.clone()], vec![])).await;
-    let vehicle_session = open(&section(vec![], vec![endpoint])).await;
+    let endpoint = local_endpoint();
+    let hub_session = hub_session(&endpoint).await;
+    let vehicle_session = vehicle_session(&endpoint).await;
 
     let state = Arc::new(Mutex::new(VehicleState {
         pending: vec![seg1.clone(), seg2.clone(), bad.clone(), seg4.clone()],
@@ -235,11 +218,7 @@ async fn the_hub_stores_each_segment_once_resumes_quarantines_and_refuses() {
         ..IngestConfig::default()
     };
     let ingest = Ingest::new(hub_session.clone(), store.clone(), config).unwrap();
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let runner = {
-        let ingest = ingest.clone();
-        tokio::spawn(async move { ingest.run(stop_rx).await })
-    };
+    let runner = RunningIngest::spawn(&ingest);
     // Appears while the hub runs.
     let refused_alive = vehicle_session
         .liveliness()
@@ -393,12 +372,7 @@ async fn the_hub_stores_each_segment_once_resumes_quarantines_and_refuses() {
         size_sum(&[&seg1, &seg4]) + (seg2.0.size_bytes - half) + 2 * bad.0.size_bytes
     );
 
-    stop_tx.send(true).unwrap();
-    let final_stats = tokio::time::timeout(Duration::from_secs(10), runner)
-        .await
-        .expect("the ingest stops within 10 s")
-        .unwrap()
-        .unwrap();
+    let final_stats = runner.stop().await;
     assert_eq!(final_stats.segments_stored, 3);
     drop(refused_alive);
     vehicle_session.close().await.unwrap();
@@ -423,10 +397,9 @@ async fn a_transfer_cut_off_when_the_vehicle_leaves_resumes_when_it_returns() {
     // 2.5 MB: three chunks; the link dies before the second.
     let seg = make_segment(vehicle_dir.path(), "veh-t", 7, 25);
     let chunk = edge::keys::UPLOAD_CHUNK_BYTES;
-    let port = free_port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let hub_session = open(&section(vec![endpoint.clone()], vec![])).await;
-    let vehicle_session = open(&section(vec![], vec![endpoint])).await;
+    let endpoint = local_endpoint();
+    let hub_session = hub_session(&endpoint).await;
+    let vehicle_session = vehicle_session(&endpoint).await;
     let state = Arc::new(Mutex::new(VehicleState {
         pending: vec![seg.clone()],
         stall_from: Some(chunk),
@@ -443,11 +416,7 @@ async fn a_transfer_cut_off_when_the_vehicle_leaves_resumes_when_it_returns() {
         ..IngestConfig::default()
     };
     let ingest = Ingest::new(hub_session.clone(), store.clone(), config).unwrap();
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let runner = {
-        let ingest = ingest.clone();
-        tokio::spawn(async move { ingest.run(stop_rx).await })
-    };
+    let runner = RunningIngest::spawn(&ingest);
     let token_key = VehicleKeys::new("veh-t").alive();
     let alive = vehicle_session
         .liveliness()
@@ -496,12 +465,7 @@ async fn a_transfer_cut_off_when_the_vehicle_leaves_resumes_when_it_returns() {
     assert_eq!(ingest.stats().bytes_fetched, seg.0.size_bytes);
     assert!(!part.exists());
     assert!(store.verify().unwrap().is_ok());
-    stop_tx.send(true).unwrap();
-    tokio::time::timeout(Duration::from_secs(10), runner)
-        .await
-        .expect("the ingest stops within 10 s")
-        .unwrap()
-        .unwrap();
+    runner.stop().await;
     vehicle_session.close().await.unwrap();
     hub_session.close().await.unwrap();
 }

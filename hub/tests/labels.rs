@@ -4,40 +4,24 @@
 //! `reindex` from the stores alone.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::path::Path;
-use std::sync::Arc;
+mod common;
+
+use std::path::{Path, PathBuf};
 
 use edge::spool::{SpoolConfig, Spooler};
-use gridmap::recording::RecordingReader;
+use gridmap::recording::RecordingWriter;
 use hindsight::dataset::snapshot::{Snapshot, Split};
 use hindsight::dataset::{DriveInput, label_drive};
-use hub::catalogue::{CATALOGUE_DIR, Catalogue, SegmentRecord};
 use hub::labels::{LabelConfig, Labeller};
-use hub::store::{PartVerdict, Store};
+
+use common::{ingest_pending, open_store_and_catalogue, spooled_drive};
 
 const VEHICLE: &str = "car-7";
 
-/// Records a drive, runs X-Racer over it, and spools both in log-time order into segments of
-/// `segment_s` seconds; returns the whole drive (sensors + maps in one file) and the spool dir.
-fn spooled_drive(dir: &Path, seconds: f64, segment_s: f64) -> (std::path::PathBuf, Spooler) {
-    let sensors = dir.join("drive.mcap");
-    rr_tests::record_small_drive(&sensors, 21, seconds).unwrap();
-    let maps = dir.join("xracer.mcap");
-    xracer::recording::run_recording(
-        &sensors,
-        &maps,
-        xracer::XRacerConfig::cpu(),
-        "cpu",
-        VEHICLE,
-        |_| {},
-    )
-    .unwrap();
-    let mut all = Vec::new();
-    for p in [&sensors, &maps] {
-        let r = RecordingReader::open(p).unwrap();
-        all.extend(r.messages().map(Result::unwrap));
-    }
-    all.sort_by_key(|m| m.log_time_ns);
+/// A drive of `seconds` with X-Racer's maps, spooled by `VEHICLE` into segments of `segment_s`
+/// seconds; returns the whole drive (sensors + maps in one file, for the reference labels) and
+/// the spool.
+fn spooled(dir: &Path, seconds: f64, segment_s: f64) -> (PathBuf, Spooler) {
     let config = SpoolConfig {
         max_segment_duration_ns: (segment_s * 1e9) as u64,
         tags: vec![
@@ -46,14 +30,10 @@ fn spooled_drive(dir: &Path, seconds: f64, segment_s: f64) -> (std::path::PathBu
         ],
         ..SpoolConfig::new(dir.join("spool"), VEHICLE, "d1")
     };
-    let (mut spool, _) = Spooler::open(config).unwrap();
-    // The whole drive in one recording, for the reference labels.
+    let (spool, all) = spooled_drive(dir, 21, seconds, config);
     let whole = dir.join("whole.mcap");
-    let mut w = gridmap::recording::RecordingWriter::create(&whole, Default::default()).unwrap();
+    let mut w = RecordingWriter::create(&whole, Default::default()).unwrap();
     for m in &all {
-        spool
-            .write_raw(&m.topic, &m.schema_name, m.log_time_ns, &m.data)
-            .unwrap();
         w.write_raw(
             &m.topic,
             &m.schema_name,
@@ -64,43 +44,16 @@ fn spooled_drive(dir: &Path, seconds: f64, segment_s: f64) -> (std::path::PathBu
         .unwrap();
     }
     w.finish().unwrap();
-    spool.finalise_open().unwrap();
     (whole, spool)
-}
-
-/// Stores every pending segment as the ingest does: part, verify and commit, then catalogue.
-fn ingest_all(spool: &Spooler, store: &Store, cat: &Catalogue, received_ms: u64) -> usize {
-    let mut n = 0;
-    for s in spool.pending() {
-        let m = &s.manifest;
-        let bytes = std::fs::read(&s.path).unwrap();
-        let mut part = store
-            .open_part(VEHICLE, &m.segment_id, m.size_bytes)
-            .unwrap();
-        part.append(&bytes).unwrap();
-        drop(part);
-        assert!(matches!(
-            store.store_part(VEHICLE, m).unwrap(),
-            PartVerdict::Stored(_)
-        ));
-        assert!(
-            cat.record_segment(&SegmentRecord::from_manifest(m, received_ms))
-                .unwrap()
-        );
-        n += 1;
-    }
-    n
 }
 
 #[test]
 fn segments_are_labelled_one_at_a_time_into_the_whole_drives_samples() {
     let dir = tempfile::tempdir().unwrap();
-    let (whole, spool) = spooled_drive(dir.path(), 16.0, 5.0);
+    let (whole, spool) = spooled(dir.path(), 16.0, 5.0);
     let data = dir.path().join("hub");
-    let (store, _) = Store::open(&data).unwrap();
-    let store = Arc::new(store);
-    let cat = Arc::new(Catalogue::open(data.join(CATALOGUE_DIR)).unwrap());
-    let segments = ingest_all(&spool, &store, &cat, 1_000);
+    let (store, cat) = open_store_and_catalogue(&data);
+    let segments = ingest_pending(&spool, &store, &cat, 1_000);
     assert!(segments >= 3, "{segments} segments");
     let v = &cat.vehicles().unwrap()[0];
     assert_eq!(v.segments as usize, segments);
