@@ -225,6 +225,12 @@ pub struct ModelSection {
     /// `cpu` or `cuda`.
     #[serde(default = "default_device")]
     pub device: String,
+    /// The hub's ed25519 public key (64 hex digits): only models it signed are installed.
+    #[serde(default)]
+    pub trusted_key: Option<String>,
+    /// A file holding the hub's public key in hex, instead of `trusted_key`.
+    #[serde(default)]
+    pub trusted_key_file: Option<PathBuf>,
 }
 
 fn default_device() -> String {

@@ -6,6 +6,7 @@ pub mod agent;
 pub mod config;
 pub mod frames;
 pub mod keys;
+pub mod models;
 pub mod spool;
 pub mod transport;
 pub mod upload;

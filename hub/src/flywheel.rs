@@ -242,6 +242,12 @@ impl Flywheel {
         &self.registry
     }
 
+    /// The model registry, shared (for services that outlive a borrow, such as the model
+    /// distribution's queryables).
+    pub fn shared_registry(&self) -> Arc<Registry> {
+        self.registry.clone()
+    }
+
     /// The catalogue.
     pub fn catalogue(&self) -> &Catalogue {
         &self.catalogue

@@ -9,6 +9,7 @@
 
 pub mod catalogue;
 pub mod config;
+pub mod distribution;
 pub mod executor;
 pub mod flywheel;
 mod fsutil;

@@ -260,6 +260,7 @@ fn serve(config: HubConfig) -> Result<()> {
             Some(f) => Some((
                 serve_train_requests(&session, f.clone()).await?,
                 serve_job_list(&session, f.clone()).await?,
+                hub::distribution::serve_models(&session, f.shared_registry()).await?,
             )),
             None => None,
         };
