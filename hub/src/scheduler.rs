@@ -642,14 +642,7 @@ impl Scheduler {
                 executor_ref.handle
             );
             tracing::warn!(job = %rec.id, "{why}");
-            self.end_attempt(&mut rec, AttemptEnd::Interrupted, None, Some(why.clone()));
-            rec.status = JobStatus::Queued;
-            rec.retry_at_unix_ms = None;
-            let _ = append_line(
-                &self.log_path(&rec.id),
-                &format!("== rr-hub {}: {why}", rec.id),
-            );
-            self.put(&rec)?;
+            self.requeue_interrupted(&mut rec, why)?;
             changed = true;
         }
         if changed {
@@ -913,20 +906,26 @@ impl Scheduler {
             }
             let why =
                 "the hub stopped; requeued, the rerun resumes from its checkpoint".to_string();
-            self.end_attempt(&mut rec, AttemptEnd::Interrupted, None, Some(why.clone()));
-            rec.status = JobStatus::Queued;
-            rec.retry_at_unix_ms = None;
-            let _ = append_line(
-                &self.log_path(&rec.id),
-                &format!("== rr-hub {}: {why}", rec.id),
-            );
-            self.put(&rec)?;
+            self.requeue_interrupted(&mut rec, why)?;
             changed = true;
         }
         if changed {
             self.flush()?;
         }
         Ok(())
+    }
+
+    /// Ends the running attempt of `rec` as interrupted (not counted against `max_attempts`),
+    /// queues the job again, notes it in the job's log and stores the record.
+    fn requeue_interrupted(&self, rec: &mut JobRecord, why: String) -> Result<(), SchedulerError> {
+        self.end_attempt(rec, AttemptEnd::Interrupted, None, Some(why.clone()));
+        rec.status = JobStatus::Queued;
+        rec.retry_at_unix_ms = None;
+        let _ = append_line(
+            &self.log_path(&rec.id),
+            &format!("== rr-hub {}: {why}", rec.id),
+        );
+        self.put(rec)
     }
 
     /// Starts the next attempt of a queued job; the record is updated in place.

@@ -411,11 +411,6 @@ impl Executor for KubernetesExecutor {
         } else if !(200..300).contains(&status) {
             return Err(api_error("POST", &url, status, &bytes));
         }
-        let mut log = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(run.log)
-            .map_err(ExecutorError::io("open the job log", run.log))?;
         let header = format!(
             "== rr-hub {} attempt {} (kubernetes Job {}/{name}) at unix ms {}\n",
             run.job,
@@ -423,13 +418,7 @@ impl Executor for KubernetesExecutor {
             self.config.namespace,
             crate::fsutil::now_unix_ms()
         );
-        log.write_all(header.as_bytes())
-            .and_then(|()| log.flush())
-            .map_err(ExecutorError::io("write the job log", run.log))?;
-        let log_start = log
-            .metadata()
-            .map_err(ExecutorError::io("read the size of the job log", run.log))?
-            .len();
+        let (_, log_start) = super::open_log_with_header(run.log, &header)?;
         tracing::info!(job = %run.job, attempt = run.attempt, name, "submitted the Kubernetes Job");
         Ok(ExecutorRef {
             executor: KUBERNETES.into(),

@@ -10,8 +10,6 @@
 //! scheduler requeues the job and the rerun resumes from the checkpoint alone in its directory.
 
 use std::collections::HashMap;
-use std::fs::OpenOptions;
-use std::io::Write;
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -77,11 +75,6 @@ impl Executor for LocalExecutor {
         if let Some(job_dir) = run.log.parent() {
             kill_strays(job_dir);
         }
-        let mut log = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(run.log)
-            .map_err(ExecutorError::io("open the job log", run.log))?;
         let header = format!(
             "== rr-hub {} attempt {} (local) at unix ms {}: {} {}\n",
             run.job,
@@ -90,13 +83,7 @@ impl Executor for LocalExecutor {
             self.rr_train.display(),
             args.join(" ")
         );
-        log.write_all(header.as_bytes())
-            .and_then(|()| log.flush())
-            .map_err(ExecutorError::io("write the job log", run.log))?;
-        let log_start = log
-            .metadata()
-            .map_err(ExecutorError::io("read the size of the job log", run.log))?
-            .len();
+        let (log, log_start) = super::open_log_with_header(run.log, &header)?;
         let stdout = log
             .try_clone()
             .map_err(ExecutorError::io("share the job log", run.log))?;

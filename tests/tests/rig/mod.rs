@@ -291,8 +291,8 @@ pub fn finish_with_verdict(mut hub: Hub, mut edges: Vec<Child>, timeout: Duratio
     verdict
 }
 
-/// Runs a workspace binary and parses its stdout as JSON; it must succeed.
-pub fn run_json(bin: &str, args: &[&str]) -> Value {
+/// Runs a workspace binary; it must exit 0. Returns its stdout.
+pub fn run_ok(bin: &str, args: &[&str]) -> Vec<u8> {
     let out = Command::new(workspace_binary(bin))
         .args(args)
         .output()
@@ -303,19 +303,10 @@ pub fn run_json(bin: &str, args: &[&str]) -> Value {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
-    serde_json::from_slice(&out.stdout).unwrap()
+    out.stdout
 }
 
-/// Runs a workspace binary; it must exit 0.
-pub fn run_ok(bin: &str, args: &[&str]) {
-    let out = Command::new(workspace_binary(bin))
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{bin} {args:?}: {}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+/// Runs a workspace binary and parses its stdout as JSON; it must succeed.
+pub fn run_json(bin: &str, args: &[&str]) -> Value {
+    serde_json::from_slice(&run_ok(bin, args)).unwrap()
 }
