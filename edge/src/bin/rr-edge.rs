@@ -58,6 +58,19 @@ enum Command {
         #[arg(long, default_value_t = 600.0)]
         timeout_s: f64,
     },
+    /// Fetches a model version from the hub, verifies its signature and hashes, installs it
+    /// into the inactive slot and switches production once it loads.
+    FetchModel {
+        /// The configuration file (`[model] slot_dir` and `trusted_key`, `[zenoh]`).
+        #[arg(long)]
+        config: PathBuf,
+        /// The registry version, e.g. v7.
+        #[arg(long)]
+        version: model_registry::VersionId,
+        /// Give up after this many seconds (a later call resumes the download).
+        #[arg(long, default_value_t = 600.0)]
+        timeout_s: f64,
+    },
     /// Lists the spool's segments.
     Spool {
         /// The configuration file.
@@ -87,8 +100,107 @@ fn main() -> Result<()> {
             linger_s,
         ),
         Command::Upload { config, timeout_s } => upload(config, timeout_s),
+        Command::FetchModel {
+            config,
+            version,
+            timeout_s,
+        } => fetch_model(config, version, timeout_s),
         Command::Spool { config } => list_spool(config),
     }
+}
+
+fn fetch_model(
+    config_path: PathBuf,
+    version: model_registry::VersionId,
+    timeout_s: f64,
+) -> Result<()> {
+    use edge::models::{FetchOptions, ModelFetcher, Progress};
+    let config = EdgeConfig::load(&config_path)?;
+    let timeout = seconds("--timeout-s", timeout_s)?;
+    let key = edge::models::trusted_key(&config.model)
+        .with_context(|| format!("{}: cannot verify models", config_path.display()))?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("start the async runtime")?;
+    let slot_dir = config.model.slot_dir.clone();
+    let installed = runtime.block_on(async {
+        let session = edge::transport::open_session(&config.zenoh)
+            .await
+            .with_context(|| format!("{}: [zenoh]", config_path.display()))?;
+        let fetcher =
+            ModelFetcher::new(session.clone(), &key, &slot_dir).with_options(FetchOptions {
+                device: config.model.device.clone(),
+                cameras: config.sensors.cameras.clone(),
+                ..FetchOptions::default()
+            });
+        let mut last_tenth = u64::MAX;
+        let fetch = fetcher.fetch_and_install(version, |p: &Progress| match p {
+            Progress::Verified {
+                version,
+                files,
+                bytes,
+            } => println!(
+                "{version}: manifest signed by the trusted hub key; {files} files, {bytes} bytes"
+            ),
+            Progress::FileStart { name, from, bytes } if *from > 0 => {
+                println!("{name}: resuming at {from} of {bytes} bytes");
+            }
+            Progress::Chunk {
+                name, done, bytes, ..
+            } => {
+                let tenth = done * 10 / (*bytes).max(1);
+                if tenth != last_tenth {
+                    last_tenth = tenth;
+                    println!("{name}: {done} of {bytes} bytes");
+                }
+            }
+            Progress::FileVerified { name } => {
+                println!("{name}: size and sha256 match the manifest")
+            }
+            Progress::Loaded { slot } => {
+                println!("loaded from slot {}: switching production", slot.name());
+            }
+            Progress::FileStart { .. } => {}
+        });
+        let outcome = tokio::time::timeout(timeout, fetch).await;
+        if let Err(e) = session.close().await {
+            tracing::warn!("closing the Zenoh session: {e}");
+        }
+        match outcome {
+            Ok(r) => r.map_err(anyhow::Error::from),
+            Err(_) => Err(anyhow::anyhow!(
+                "not done within {timeout_s} s; run it again to resume the download"
+            )),
+        }
+    });
+    let installed = installed.with_context(|| format!("rr-edge fetch-model {version}"))?;
+    if installed.already_installed {
+        println!(
+            "{version} is already in production (slot {}); nothing changed",
+            installed.slot.name()
+        );
+    } else {
+        println!(
+            "installed {version} in slot {} ({}), production -> {}; fetched {} bytes in {} chunks ({} resumed); previous: {}",
+            installed.slot.name(),
+            installed.dir.display(),
+            installed.slot.link_target().display(),
+            installed.bytes_fetched,
+            installed.chunks,
+            installed.bytes_resumed,
+            installed
+                .previous
+                .as_ref()
+                .map_or("none".to_string(), |p| format!(
+                    "{} in slot {}",
+                    p.version,
+                    p.slot.name()
+                ))
+        );
+    }
+    Ok(())
 }
 
 fn seconds(name: &str, s: f64) -> Result<std::time::Duration> {
