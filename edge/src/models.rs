@@ -896,17 +896,11 @@ fn install(
     sync_dir(&slots)?;
     remove_dir_if_present(&old)?;
     switch_production(slot_dir, target)?;
-    let previous = active.map(|slot| SlotVersion {
-        slot,
-        version: previous_state
-            .as_ref()
+    let previous = active.and_then(|slot| {
+        previous_state
             .filter(|s| s.active.slot == slot)
-            .map_or(VersionId(0), |s| s.active.version),
-        weights_sha256: previous_state
-            .as_ref()
-            .filter(|s| s.active.slot == slot)
-            .map(|s| s.active.weights_sha256.clone())
-            .unwrap_or_default(),
+            .map(|s| s.active)
+            .or_else(|| slot_version_on_disk(&slots, slot))
     });
     let state = SlotState {
         active: SlotVersion {
@@ -933,6 +927,25 @@ fn install(
         bytes_resumed: 0,
         chunks: 0,
         already_installed: false,
+    })
+}
+
+/// The version and weights hash a slot holds, from its `version` and `manifest.json` files
+/// (for a slot the state file does not describe, e.g. one installed by hand).
+fn slot_version_on_disk(slots: &Path, slot: Slot) -> Option<SlotVersion> {
+    let dir = slots.join(slot.name());
+    let version = fs::read_to_string(dir.join(VERSION_FILE))
+        .ok()?
+        .trim()
+        .parse::<VersionId>()
+        .ok()?;
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&fs::read(dir.join(model_registry::ARTIFACT_MANIFEST_FILE)).ok()?)
+            .ok()?;
+    Some(SlotVersion {
+        slot,
+        version,
+        weights_sha256: manifest.get("weights_sha256")?.as_str()?.to_string(),
     })
 }
 

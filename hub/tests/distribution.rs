@@ -284,9 +284,25 @@ async fn tampered_foreign_unsigned_unloadable_and_missing_models_are_refused_and
     let _service = serve_models(&hub, reg.clone()).await.unwrap();
     let slot_dir = tmp.path().join("models");
     let f = fetcher(&vehicle, &key, &slot_dir);
-    f.fetch_and_install(good, |_: &Progress| {}).await.unwrap();
+    // A model installed by hand as a plain directory: it becomes slot a, the fetched one b.
+    let legacy = slot_dir.join("production");
+    std::fs::create_dir_all(&legacy).unwrap();
+    for name in ["weights.safetensors", "manifest.json"] {
+        std::fs::copy(a.narrow.join(name), legacy.join(name)).unwrap();
+    }
+    let legacy_sha = sha256_of(&legacy.join("weights.safetensors"));
+    let installed = f.fetch_and_install(good, |_: &Progress| {}).await.unwrap();
+    assert_eq!(installed.slot, Slot::B);
+    assert_eq!(
+        installed.previous, None,
+        "a hand-installed model names no version"
+    );
     let link = || std::fs::read_link(slot_dir.join("production")).unwrap();
-    assert_eq!(link(), PathBuf::from("slots/a"));
+    assert_eq!(link(), PathBuf::from("slots/b"));
+    assert_eq!(
+        sha256_of(&slot_dir.join("slots/a/weights.safetensors")),
+        legacy_sha
+    );
 
     // Verified bytes whose weights do not fit the network: refused at the load check.
     let e = f
@@ -297,10 +313,15 @@ async fn tampered_foreign_unsigned_unloadable_and_missing_models_are_refused_and
         matches!(e, ModelError::Load { version, .. } if version == misfit),
         "{e}"
     );
-    assert_eq!(link(), PathBuf::from("slots/a"));
+    assert_eq!(link(), PathBuf::from("slots/b"));
     assert_eq!(production_version(&slot_dir), "v1");
-    assert!(!slot_dir.join("slots/b").exists());
-    assert!(!slot_dir.join("slots/.tmp-b").exists());
+    // The inactive slot it was meant for is untouched, and nothing is left half-installed.
+    assert_eq!(
+        sha256_of(&slot_dir.join("slots/a/weights.safetensors")),
+        legacy_sha
+    );
+    assert!(!slot_dir.join("slots/.tmp-a").exists());
+    assert!(!slot_dir.join(format!("staging/{misfit}")).exists());
 
     // A flipped byte in a stored blob: the sha256 check refuses it and names the file.
     let tampered = register(&reg, &a.narrow);
@@ -327,7 +348,7 @@ async fn tampered_foreign_unsigned_unloadable_and_missing_models_are_refused_and
             .join(format!("staging/{tampered}/weights.safetensors.part"))
             .exists()
     );
-    assert_eq!(link(), PathBuf::from("slots/a"));
+    assert_eq!(link(), PathBuf::from("slots/b"));
     assert_eq!(production_version(&slot_dir), "v1");
 
     // Signed by another hub's key.
@@ -380,6 +401,6 @@ async fn tampered_foreign_unsigned_unloadable_and_missing_models_are_refused_and
         .await
         .unwrap_err();
     assert!(matches!(e, ModelError::Unsigned { .. }), "{e}");
-    assert_eq!(link(), PathBuf::from("slots/a"));
+    assert_eq!(link(), PathBuf::from("slots/b"));
     assert_eq!(production_version(&slot_dir), "v1");
 }
