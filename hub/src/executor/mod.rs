@@ -244,6 +244,28 @@ pub(crate) fn utf8(path: &Path) -> Result<String, ExecutorError> {
         })
 }
 
+/// Opens an attempt's log for appending, writes its header line, and returns the file and the
+/// offset where the attempt's own output begins.
+pub(crate) fn open_log_with_header(
+    log: &std::path::Path,
+    header: &str,
+) -> Result<(std::fs::File, u64), ExecutorError> {
+    use std::io::Write;
+    let mut file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .map_err(ExecutorError::io("open the job log", log))?;
+    file.write_all(header.as_bytes())
+        .and_then(|()| file.flush())
+        .map_err(ExecutorError::io("write the job log", log))?;
+    let start = file
+        .metadata()
+        .map_err(ExecutorError::io("read the size of the job log", log))?
+        .len();
+    Ok((file, start))
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
@@ -294,26 +316,4 @@ mod tests {
             .exited_cleanly()
         );
     }
-}
-
-/// Opens an attempt's log for appending, writes its header line, and returns the file and the
-/// offset where the attempt's own output begins.
-pub(crate) fn open_log_with_header(
-    log: &std::path::Path,
-    header: &str,
-) -> Result<(std::fs::File, u64), ExecutorError> {
-    use std::io::Write;
-    let mut file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(log)
-        .map_err(ExecutorError::io("open the job log", log))?;
-    file.write_all(header.as_bytes())
-        .and_then(|()| file.flush())
-        .map_err(ExecutorError::io("write the job log", log))?;
-    let start = file
-        .metadata()
-        .map_err(ExecutorError::io("read the size of the job log", log))?
-        .len();
-    Ok((file, start))
 }
