@@ -374,13 +374,16 @@ fn run_flywheel(f: &Flywheel, stop: &AtomicBool) {
     }
 }
 
-/// Serves [`hub::flywheel::TRAIN_KEY`]: an operator's request to train now.
-async fn serve_train_requests(
+/// Declares a queryable on `key` whose answer `answer(flywheel, payload)` computes on a
+/// blocking thread: `Ok` bytes become the reply, `Err` text an error reply.
+async fn serve_operator_query(
     session: &zenoh::Session,
+    key: &'static str,
     flywheel: Arc<Flywheel>,
+    answer: fn(&Flywheel, &[u8]) -> Result<Vec<u8>, String>,
 ) -> Result<zenoh::query::Queryable<()>> {
-    let q = session
-        .declare_queryable(hub::flywheel::TRAIN_KEY)
+    session
+        .declare_queryable(key)
         .callback(move |query| {
             let flywheel = flywheel.clone();
             let payload = query
@@ -388,28 +391,36 @@ async fn serve_train_requests(
                 .map(|p| p.to_bytes().to_vec())
                 .unwrap_or_default();
             tokio::task::spawn(async move {
-                let answer = tokio::task::spawn_blocking(move || {
-                    let req: hub::flywheel::TrainRequest = serde_json::from_slice(&payload)
-                        .map_err(|e| format!("the request is not a TrainRequest in JSON: {e}"))?;
-                    let reply = flywheel.operator_train(&req)?;
-                    tracing::info!(actor = %req.actor, reason = %req.reason, job = %reply.job, version = %reply.version, "operator asked to train");
-                    serde_json::to_vec(&reply).map_err(|e| e.to_string())
-                })
-                .await
-                .unwrap_or_else(|e| Err(format!("the request failed: {e}")));
-                let key = query.key_expr().clone();
-                let sent = match answer {
-                    Ok(bytes) => query.reply(key, bytes).await,
+                let result = tokio::task::spawn_blocking(move || answer(&flywheel, &payload))
+                    .await
+                    .unwrap_or_else(|e| Err(format!("the request failed: {e}")));
+                let reply_key = query.key_expr().clone();
+                let sent = match result {
+                    Ok(bytes) => query.reply(reply_key, bytes).await,
                     Err(msg) => query.reply_err(msg).await,
                 };
                 if let Err(e) = sent {
-                    tracing::warn!("cannot answer a training request: {e}");
+                    tracing::warn!("cannot answer a query on {key}: {e}");
                 }
             });
         })
         .await
-        .map_err(|e| anyhow::anyhow!("declare the queryable {}: {e}", hub::flywheel::TRAIN_KEY))?;
-    Ok(q)
+        .map_err(|e| anyhow::anyhow!("declare the queryable {key}: {e}"))
+}
+
+/// Serves [`hub::flywheel::TRAIN_KEY`]: an operator's request to train now.
+async fn serve_train_requests(
+    session: &zenoh::Session,
+    flywheel: Arc<Flywheel>,
+) -> Result<zenoh::query::Queryable<()>> {
+    serve_operator_query(session, hub::flywheel::TRAIN_KEY, flywheel, |f, payload| {
+        let req: hub::flywheel::TrainRequest = serde_json::from_slice(payload)
+            .map_err(|e| format!("the request is not a TrainRequest in JSON: {e}"))?;
+        let reply = f.operator_train(&req)?;
+        tracing::info!(actor = %req.actor, reason = %req.reason, job = %reply.job, version = %reply.version, "operator asked to train");
+        serde_json::to_vec(&reply).map_err(|e| e.to_string())
+    })
+    .await
 }
 
 /// Serves [`hub::flywheel::JOBS_KEY`]: the job records as JSON.
@@ -417,30 +428,11 @@ async fn serve_job_list(
     session: &zenoh::Session,
     flywheel: Arc<Flywheel>,
 ) -> Result<zenoh::query::Queryable<()>> {
-    let q = session
-        .declare_queryable(hub::flywheel::JOBS_KEY)
-        .callback(move |query| {
-            let flywheel = flywheel.clone();
-            tokio::task::spawn(async move {
-                let answer = tokio::task::spawn_blocking(move || {
-                    let jobs = flywheel.scheduler().list().map_err(|e| e.to_string())?;
-                    serde_json::to_vec(&jobs).map_err(|e| e.to_string())
-                })
-                .await
-                .unwrap_or_else(|e| Err(format!("the request failed: {e}")));
-                let key = query.key_expr().clone();
-                let sent = match answer {
-                    Ok(bytes) => query.reply(key, bytes).await,
-                    Err(msg) => query.reply_err(msg).await,
-                };
-                if let Err(e) = sent {
-                    tracing::warn!("cannot answer a job listing: {e}");
-                }
-            });
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("declare the queryable {}: {e}", hub::flywheel::JOBS_KEY))?;
-    Ok(q)
+    serve_operator_query(session, hub::flywheel::JOBS_KEY, flywheel, |f, _| {
+        let jobs = f.scheduler().list().map_err(|e| e.to_string())?;
+        serde_json::to_vec(&jobs).map_err(|e| e.to_string())
+    })
+    .await
 }
 
 /// One query to a running hub at `connect`: the reply's bytes, or the hub's error message.
