@@ -41,7 +41,7 @@ pub const MODELS_ROOT: &str = "hub/models";
 /// Bytes asked for per chunk query.
 pub const MODEL_CHUNK_BYTES: u64 = 1 << 20;
 /// The most bytes the hub serves in one chunk.
-pub const MAX_MODEL_CHUNK_BYTES: u64 = 4 << 20;
+pub const MAX_MODEL_CHUNK_BYTES: u64 = crate::keys::MAX_UPLOAD_CHUNK_BYTES;
 /// The production link under the slot directory.
 pub const PRODUCTION: &str = "production";
 /// The directory of the A/B slots under the slot directory.

@@ -141,7 +141,8 @@ fn last_chunk(key: &str) -> &str {
     key.rsplit('/').next().unwrap_or("")
 }
 
-/// Offset and length of a chunk query, checked against the segment's size.
+/// Offset and length of a chunk query, checked against the file's size (a spool segment, or a
+/// model file the hub serves the same way).
 pub fn chunk_range(
     offset: Option<&str>,
     length: Option<&str>,
@@ -161,7 +162,7 @@ pub fn chunk_range(
     }
     if offset > size {
         return Err(format!(
-            "offset {offset} is past the end of the segment ({size} bytes)"
+            "offset {offset} is past the end of the file ({size} bytes)"
         ));
     }
     Ok((offset, length.min(size - offset)))

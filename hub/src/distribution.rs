@@ -7,7 +7,7 @@
 //! - `hub/models/<version>/manifest`: the version's `SignedManifest` as stored, in JSON;
 //! - `hub/models/<version>/file/<name>?offset=<u64>;length=<u64>`: exactly those bytes of the
 //!   stored blob of the file `<name>` the manifest lists, shorter only at its end; `length` is 1
-//!   to [`MAX_MODEL_CHUNK_BYTES`].
+//!   to [`edge::models::MAX_MODEL_CHUNK_BYTES`].
 //!
 //! Anything else gets an error reply that says why. The hub serves the bytes it stores and does
 //! not re-hash them per chunk: the edge checks every file's sha256 against the signed manifest,
@@ -20,7 +20,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use edge::models::{MAX_MODEL_CHUNK_BYTES, MODELS_ROOT};
+use edge::models::MODELS_ROOT;
 use model_registry::registry::BLOBS_DIR;
 use model_registry::{Registry, VersionId};
 use zenoh::Session;
@@ -164,32 +164,10 @@ async fn serve_manifest(
     }
 }
 
-/// Offset and length of a chunk query of a file of `size` bytes: length 1 to
-/// [`MAX_MODEL_CHUNK_BYTES`], offset at most `size`; the length is cut at the file's end.
-pub fn chunk_range(
-    offset: Option<&str>,
-    length: Option<&str>,
-    size: u64,
-) -> Result<(u64, u64), String> {
-    let parse = |name: &str, v: Option<&str>| -> Result<u64, String> {
-        v.ok_or_else(|| format!("parameter `{name}` missing (offset=<bytes>;length=<bytes>)"))?
-            .parse::<u64>()
-            .map_err(|_| format!("parameter `{name}` is not a byte count"))
-    };
-    let offset = parse("offset", offset)?;
-    let length = parse("length", length)?;
-    if length == 0 || length > MAX_MODEL_CHUNK_BYTES {
-        return Err(format!(
-            "length {length} must be 1 to {MAX_MODEL_CHUNK_BYTES} bytes"
-        ));
-    }
-    if offset > size {
-        return Err(format!(
-            "offset {offset} is past the end of the file ({size} bytes)"
-        ));
-    }
-    Ok((offset, length.min(size - offset)))
-}
+/// Offset and length of a chunk query: the segment upload's check (length 1 to
+/// [`edge::models::MAX_MODEL_CHUNK_BYTES`], the same limit, offset at most the file's size, the length cut at
+/// its end).
+pub use edge::upload::chunk_range;
 
 /// Where the blob `sha256` of `registry` lives (the registry's documented layout).
 fn blob_path(registry: &Registry, sha256: &str) -> Result<PathBuf, String> {
@@ -274,6 +252,7 @@ async fn serve_chunk(query: Query, registry: Arc<Registry>, counters: Arc<Distri
 #[cfg(test)]
 mod tests {
     use super::*;
+    use edge::models::MAX_MODEL_CHUNK_BYTES;
 
     #[test]
     fn a_chunk_range_is_cut_at_the_end_and_bad_ranges_are_refused() {
