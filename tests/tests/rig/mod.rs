@@ -215,6 +215,18 @@ pub struct Hub {
     pub log: Vec<String>,
 }
 
+/// A hub left running by a failed assertion would keep its data directory's disk space (its
+/// files are deleted with the test's directory but held open) and its port: a `Hub` is always
+/// killed when dropped.
+impl Drop for Hub {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
 impl Hub {
     /// Waits for a log line containing any of `patterns`; returns it, or None at `timeout`.
     pub fn wait_for(&mut self, patterns: &[&str], timeout: Duration) -> Option<String> {
