@@ -3,6 +3,8 @@
 //! another, over localhost TCP. Real, loadable model artifacts (`write_untrained_artifact`).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, OnceLock};
@@ -60,17 +62,7 @@ fn artifacts() -> &'static Artifacts {
         let dir = tempfile::tempdir().unwrap();
         let cpu = dir.path().join("cpu");
         roadrunner::artifact::write_untrained_artifact(&cpu, &ModelConfig::cpu(), None).unwrap();
-        let mut cfg = ModelConfig::cpu();
-        cfg.image_width = 64;
-        cfg.image_height = 48;
-        cfg.lss_up_channels = 16;
-        cfg.image_channels = 8;
-        cfg.pillars.pfn_channels = 8;
-        cfg.pillars.block_channels = [8, 16, 16];
-        cfg.pillars.block_layers = [1, 1, 1];
-        cfg.pillars.up_channels = 8;
-        cfg.decoder.channels = [8, 16, 16];
-        cfg.decoder.up_channels = [16, 8];
+        let cfg = common::narrow_cpu_model();
         let narrow = dir.path().join("narrow");
         let narrow_manifest =
             roadrunner::artifact::write_untrained_artifact(&narrow, &cfg, None).unwrap();

@@ -12,7 +12,6 @@ use std::sync::OnceLock;
 use hindsight::dataset::snapshot::Split;
 use hindsight::dataset::{BuildConfig, DriveInput, SplitRule, build_snapshot};
 use hub::gate::{Gate, GateConfig, GateError, HeadlineMetric, ModelRole};
-use roadrunner::config::ModelConfig;
 
 /// `rr-train`, built beside `rr-hub` by `cargo build -p rr-training-jobs --bins` with the same
 /// profile (cargo builds only this package's binaries for its tests).
@@ -80,17 +79,7 @@ fn fixture() -> &'static Fixture {
         let untrained = dir.join("untrained");
         // The cpu model on 64 x 48 images, with narrow channels: what the gate checks does not
         // depend on the untrained model's width, and a narrow one predicts faster.
-        let mut cfg = ModelConfig::cpu();
-        cfg.image_width = 64;
-        cfg.image_height = 48;
-        cfg.lss_up_channels = 16;
-        cfg.image_channels = 8;
-        cfg.pillars.pfn_channels = 8;
-        cfg.pillars.block_channels = [8, 16, 16];
-        cfg.pillars.block_layers = [1, 1, 1];
-        cfg.pillars.up_channels = 8;
-        cfg.decoder.channels = [8, 16, 16];
-        cfg.decoder.up_channels = [16, 8];
+        let cfg = common::narrow_cpu_model();
         roadrunner::artifact::write_untrained_artifact(&untrained, &cfg, None).unwrap();
         Fixture {
             root,

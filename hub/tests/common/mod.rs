@@ -387,3 +387,20 @@ pub fn ingest_pending(
     }
     n
 }
+
+/// The `cpu` model on 64 x 48 images with narrow channels: a real, loadable network that
+/// predicts fast, for tests whose checks do not depend on the model's width.
+pub fn narrow_cpu_model() -> roadrunner::config::ModelConfig {
+    let mut cfg = roadrunner::config::ModelConfig::cpu();
+    cfg.image_width = 64;
+    cfg.image_height = 48;
+    cfg.lss_up_channels = 16;
+    cfg.image_channels = 8;
+    cfg.pillars.pfn_channels = 8;
+    cfg.pillars.block_channels = [8, 16, 16];
+    cfg.pillars.block_layers = [1, 1, 1];
+    cfg.pillars.up_channels = 8;
+    cfg.decoder.channels = [8, 16, 16];
+    cfg.decoder.up_channels = [16, 8];
+    cfg
+}
