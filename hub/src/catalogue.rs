@@ -292,13 +292,12 @@ impl Catalogue {
     /// `<data>/catalogue.sled`). sled holds a lock: one process at a time.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, CatalogueError> {
         let path = path.as_ref().to_path_buf();
-        let db = sled::Config::new()
-            .path(&path)
-            .open()
-            .map_err(|source| CatalogueError::Db {
+        let (db, _) = model_registry::sled_open::open_after_crash(&path).map_err(|source| {
+            CatalogueError::Db {
                 path: path.clone(),
                 source,
-            })?;
+            }
+        })?;
         let tree = |name: &str| {
             db.open_tree(name).map_err(|source| CatalogueError::Db {
                 path: path.clone(),

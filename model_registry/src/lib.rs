@@ -5,7 +5,8 @@
 //! - [`signing`]: the hub's key file, signing, and the verification the edge runs before it
 //!   installs weights (no database);
 //! - [`manifest`]: what the signed documents hold ([`VersionManifest`], [`GateReportManifest`]);
-//! - [`blobs`]: the content-addressed, crash-safe file store.
+//! - [`blobs`]: the content-addressed, crash-safe file store;
+//! - [`sled_open`]: opening a sled database a killed process left (registry and hub catalogue).
 //!
 //! The layout, life cycle, signing format and crash-safety argument are in the crate's
 //! `README.md`.
@@ -15,6 +16,7 @@ pub mod error;
 pub mod manifest;
 pub mod registry;
 pub mod signing;
+pub mod sled_open;
 
 pub use error::RegistryError;
 pub use manifest::{

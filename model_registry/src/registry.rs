@@ -533,7 +533,7 @@ impl Registry {
             path: db_path.clone(),
             source,
         };
-        let db = sled::Config::new().path(&db_path).open().map_err(|e| {
+        let (db, _) = crate::sled_open::open_after_crash(&db_path).map_err(|e| {
             // sled reports a held lock only as this text.
             if e.to_string().contains("could not acquire lock") {
                 RegistryError::Layout {
