@@ -89,6 +89,11 @@ impl VehicleKeys {
         self.key(&format!("spool/ack/{segment_id}"))
     }
 
+    /// The agent's shadow-mode reports (`roadrunner.v1.ShadowReport`, one per report window).
+    pub fn shadow_report(&self) -> String {
+        self.key("shadow/report")
+    }
+
     /// The recording topic of a sensor key, the inverse of [`Self::sensor`].
     pub fn topic_of_sensor_key(&self, key: &str) -> Option<String> {
         let prefix = self.key("sensors/");
@@ -108,6 +113,22 @@ pub fn vehicle_of_key(key: &str) -> Option<&str> {
     let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?;
     let id = rest.split('/').next()?;
     valid_id(id).then_some(id)
+}
+
+/// Root of the hub's model assignments: `hub/assignments/<group>` carries the group's signed
+/// [`model_registry::ModelAssignment`] (put when it changes and periodically, and a queryable
+/// for agents that start later). Only the hub may write under `hub/` (access control in
+/// `deploy/`); the signature makes a forged one useless even on an open transport.
+pub const ASSIGNMENTS_ROOT: &str = "hub/assignments";
+
+/// The key of one group's assignment.
+pub fn assignment_key(group: &str) -> String {
+    format!("{ASSIGNMENTS_ROOT}/{group}")
+}
+
+/// Every vehicle's shadow reports, for the hub's rollout controller.
+pub fn all_shadow_reports() -> String {
+    format!("{ROOT}/*/shadow/report")
 }
 
 /// Liveliness tokens of every vehicle, for the hub and `rr-fleet status`.
@@ -134,6 +155,8 @@ mod tests {
         assert_eq!(k.topic_of_sensor_key("fleet/veh-2/sensors/odom"), None);
         assert_eq!(k.spool_segment("s-1"), "fleet/veh-1/spool/segment/s-1");
         assert_eq!(vehicle_of_key("fleet/veh-1/alive"), Some("veh-1"));
+        assert_eq!(k.shadow_report(), "fleet/veh-1/shadow/report");
+        assert_eq!(assignment_key("canary"), "hub/assignments/canary");
         assert_eq!(vehicle_of_key("fleet/a*b/alive"), None);
         assert!(valid_id("veh_2-A"));
         for bad in ["", "a/b", "a*", "$x", &"x".repeat(65)] {

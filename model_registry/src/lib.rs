@@ -20,8 +20,8 @@ pub mod sled_open;
 
 pub use error::RegistryError;
 pub use manifest::{
-    ARTIFACT_FILES, ARTIFACT_MANIFEST_FILE, ArtifactFile, GateReportManifest, Lineage,
-    ParseVersionIdError, VersionId, VersionManifest, WEIGHTS_FILE,
+    ARTIFACT_FILES, ARTIFACT_MANIFEST_FILE, ASSIGNMENT_FORMAT, ArtifactFile, GateReportManifest,
+    Lineage, ModelAssignment, ParseVersionIdError, VersionId, VersionManifest, WEIGHTS_FILE,
 };
 pub use registry::{
     AliasEntry, AuditAction, AuditEntry, Finding, Registry, Status, VerifyReport, VersionRecord,

@@ -11,6 +11,8 @@ pub const VERSION_MANIFEST_FORMAT: &str = "rr-registry/1";
 /// The `format` of a [`GateReportManifest`]; differs from the version manifest's so that one
 /// signed document can never be passed off as the other.
 pub const GATE_REPORT_FORMAT: &str = "rr-registry-gate/1";
+/// The `format` of a [`ModelAssignment`] (distinct again, for the same reason).
+pub const ASSIGNMENT_FORMAT: &str = "rr-assignment/1";
 /// The weights file of a model artifact directory (as `rr-train fit --out` writes it).
 pub const WEIGHTS_FILE: &str = "weights.safetensors";
 /// The manifest file of a model artifact directory.
@@ -127,6 +129,29 @@ pub struct GateReportManifest {
     pub created_unix_s: u64,
     /// The gate's report as given (JSON).
     pub report: serde_json::Value,
+    /// The signing key (hex of the ed25519 public key).
+    pub key_id: String,
+}
+
+/// What the hub tells the vehicles of one rollout group to run (issue 9), published signed on
+/// `hub/assignments/<group>`: the production model, and the candidate to run in shadow mode
+/// beside it. Edges verify the signature and ignore an assignment whose `audit_seq` is below
+/// the last one they applied, so a replayed old assignment cannot roll a vehicle back.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ModelAssignment {
+    /// [`ASSIGNMENT_FORMAT`].
+    pub format: String,
+    /// The rollout group.
+    pub group: String,
+    /// The model whose maps the vehicles publish; `None`: X-Racer only.
+    pub production: Option<VersionId>,
+    /// The model run in shadow mode beside production; `None`: no shadow.
+    pub candidate: Option<VersionId>,
+    /// The registry audit sequence number of the latest alias move this reflects (0: none);
+    /// never decreases for a group.
+    pub audit_seq: u64,
+    /// When the hub signed it, milliseconds since the Unix epoch.
+    pub issued_unix_ms: u64,
     /// The signing key (hex of the ed25519 public key).
     pub key_id: String,
 }

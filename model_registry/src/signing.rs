@@ -18,7 +18,8 @@ use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
 use crate::manifest::{
-    GATE_REPORT_FORMAT, GateReportManifest, VERSION_MANIFEST_FORMAT, VersionManifest,
+    ASSIGNMENT_FORMAT, GATE_REPORT_FORMAT, GateReportManifest, ModelAssignment,
+    VERSION_MANIFEST_FORMAT, VersionManifest,
 };
 
 /// Length of a signing key file: the 32-byte ed25519 seed, nothing else.
@@ -270,6 +271,26 @@ pub fn verify_gate_report(
     Ok(report)
 }
 
+/// [`verify_signed`], then parses the document as a [`ModelAssignment`] and checks its format
+/// and that its key id is the signer's.
+pub fn verify_assignment(
+    doc: &SignedDocument,
+    trusted_public_key_hex: &str,
+) -> Result<ModelAssignment, SigningError> {
+    let value = verify_signed(doc, trusted_public_key_hex)?;
+    let assignment: ModelAssignment =
+        serde_json::from_value(value).map_err(|e| SigningError::Content {
+            problem: format!("not a model assignment: {e}"),
+        })?;
+    check_format_and_key(
+        &assignment.format,
+        ASSIGNMENT_FORMAT,
+        &assignment.key_id,
+        doc,
+    )?;
+    Ok(assignment)
+}
+
 fn check_format_and_key(
     format: &str,
     expected: &str,
@@ -407,6 +428,40 @@ mod tests {
             .map(|f| signed.manifest_json.find(f).unwrap())
             .collect();
         assert!(positions.windows(2).all(|w| w[0] < w[1]), "{positions:?}");
+    }
+
+    #[test]
+    fn assignments_verify_and_a_version_manifest_is_no_assignment() {
+        let k = key(7);
+        let a = ModelAssignment {
+            format: ASSIGNMENT_FORMAT.into(),
+            group: "canary".into(),
+            production: Some(VersionId(2)),
+            candidate: Some(VersionId(3)),
+            audit_seq: 17,
+            issued_unix_ms: 1_766_000_000_000,
+            key_id: public_key_hex(&k),
+        };
+        let signed = sign_document(&k, &a).unwrap();
+        assert_eq!(verify_assignment(&signed, &public_key_hex(&k)).unwrap(), a);
+        let manifest = sign_document(&k, &manifest(&k)).unwrap();
+        assert!(matches!(
+            verify_assignment(&manifest, &public_key_hex(&k)),
+            Err(SigningError::Content { .. })
+        ));
+        let mut forged = signed.clone();
+        forged.manifest_json = forged
+            .manifest_json
+            .replace("\"audit_seq\":17", "\"audit_seq\":99");
+        assert!(matches!(
+            verify_assignment(&forged, &public_key_hex(&k)),
+            Err(SigningError::Tampered)
+        ));
+        let other = key(8);
+        assert!(matches!(
+            verify_assignment(&sign_document(&other, &a).unwrap(), &public_key_hex(&k)),
+            Err(SigningError::ForeignKey { .. })
+        ));
     }
 
     #[test]
