@@ -1,6 +1,7 @@
 //! `rr-train`: trains the RoadRunner network on a dataset snapshot (paper Section III-E) and
 //! writes a model artifact; predicts a split with an artifact for `rr-eval`; trains and scores
-//! the ablations of the paper's Table IV.
+//! the ablations of the paper's Table IV; writes an untrained artifact at a preset's sizes
+//! (`init`, for benchmarks).
 
 use std::path::{Path, PathBuf};
 
@@ -73,6 +74,20 @@ enum Command {
         #[arg(long)]
         max_eval_samples: Option<usize>,
         /// Directory for the artifacts and `ablations.md`.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write the artifact of an untrained network (random heads) at a preset's sizes, for
+    /// benchmarks and tests of what moves or runs a model, whose cost does not depend on the
+    /// weights' values.
+    Init {
+        /// Model preset: cpu or paper.
+        #[arg(long)]
+        preset: String,
+        /// Trunk weights (default: none, the trunk is random too).
+        #[arg(long)]
+        trunk_weights: Option<PathBuf>,
+        /// The artifact directory (created; must be empty or missing).
         #[arg(long)]
         out: PathBuf,
     },
@@ -201,6 +216,40 @@ fn fit(a: &FitArgs, ablation: &str, out: &Path) -> Result<roadrunner::ModelManif
     Ok(m.clone())
 }
 
+/// Writes an untrained `preset` artifact into `out`, which must be missing or empty so that an
+/// existing artifact is never overwritten.
+fn init(
+    preset: &str,
+    trunk_weights: Option<&Path>,
+    out: &Path,
+) -> Result<roadrunner::ModelManifest> {
+    let cfg = roadrunner::config::ModelConfig::preset(preset)
+        .with_context(|| format!("--preset {preset}: use cpu or paper"))?;
+    match std::fs::read_dir(out) {
+        Ok(mut entries) => {
+            if entries.next().is_some() {
+                bail!(
+                    "--out {} is not empty; give a new directory (an existing artifact is never overwritten)",
+                    out.display()
+                );
+            }
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(e).with_context(|| format!("--out {}", out.display())),
+    }
+    if let Some(t) = trunk_weights
+        && !t.is_file()
+    {
+        bail!("--trunk-weights {} not found", t.display());
+    }
+    roadrunner::artifact::write_untrained_artifact(out, &cfg, trunk_weights).with_context(|| {
+        format!(
+            "writing the untrained {preset} artifact to {}",
+            out.display()
+        )
+    })
+}
+
 /// The paper's Table IV columns for the RoadRunner source of each report, X-Racer last.
 fn table(rows: &[(String, EvalReport)]) -> String {
     let f = |v: Option<f64>, d: usize| v.map_or("–".to_string(), |x| format!("{x:.d$}"));
@@ -322,6 +371,55 @@ fn main() -> Result<()> {
             std::fs::write(&path, &md).with_context(|| format!("writing {}", path.display()))?;
             print!("{md}");
         }
+        Command::Init {
+            preset,
+            trunk_weights,
+            out,
+        } => {
+            let m = init(&preset, trunk_weights.as_deref(), &out)?;
+            println!("artifact {}", out.display());
+            println!(
+                "untrained {} model: weights {} bytes, sha256 {}",
+                m.config.preset, m.weights_bytes, m.weights_sha256
+            );
+        }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn init_writes_a_loadable_untrained_artifact_of_the_preset() {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path().join("model");
+        let m = init("cpu", None, &out).unwrap();
+        assert_eq!(m.config, roadrunner::config::ModelConfig::cpu());
+        assert_eq!(m.training.steps, 0);
+        let weights = std::fs::metadata(out.join("weights.safetensors")).unwrap();
+        assert_eq!(weights.len(), m.weights_bytes);
+        assert!(m.weights_bytes > 1 << 20, "{} bytes", m.weights_bytes);
+        let (_, loaded) = load_artifact(&out, Device::Cpu).unwrap();
+        assert_eq!(loaded.weights_sha256, m.weights_sha256);
+        assert_eq!(loaded.config.preset, "cpu");
+    }
+
+    #[test]
+    fn init_refuses_an_unknown_preset_and_a_non_empty_directory() {
+        let tmp = tempfile::tempdir().unwrap();
+        let err = init("huge", None, &tmp.path().join("a")).unwrap_err();
+        assert!(format!("{err:#}").contains("--preset huge"), "{err:#}");
+        assert!(!tmp.path().join("a").exists());
+        let used = tmp.path().join("used");
+        std::fs::create_dir_all(&used).unwrap();
+        std::fs::write(used.join("weights.safetensors"), b"keep me").unwrap();
+        let err = init("cpu", None, &used).unwrap_err();
+        assert!(format!("{err:#}").contains("not empty"), "{err:#}");
+        assert_eq!(
+            std::fs::read(used.join("weights.safetensors")).unwrap(),
+            b"keep me"
+        );
+    }
 }
