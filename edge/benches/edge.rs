@@ -131,6 +131,7 @@ fn latency(dir: &std::path::Path) {
                 drive_id: "bench".into(),
                 xracer: xracer::XRacerConfig::preset("cpu").unwrap(),
                 model_dir: None,
+                candidate_dir: None,
                 linger: Duration::ZERO,
             },
             Arc::new(AtomicBool::new(false)),

@@ -23,6 +23,11 @@ use zenoh::Wait;
 
 use crate::config::EdgeConfig;
 use crate::frames::{AssembledFrame, AssemblyStats, FrameAssembler};
+use crate::rollout::{AssignmentStats, Follower, FollowerCounters};
+use crate::shadow::{
+    CandidateFrame, Disagreement, ModelFrame, Reference, ShadowBudget, ShadowDecision,
+    ShadowReporter, ShadowSettings, ShadowStats,
+};
 use crate::spool::{OpenReport, SpoolError, SpoolStats, Spooler};
 use crate::transport::{MapPublishers, Transport, TransportError};
 use crate::upload::{AckRequest, AckSink, SharedView, UploadService, UploadView};
@@ -190,8 +195,16 @@ pub struct RunReport {
     pub upload_acks: u64,
     /// Finalised segments still unacknowledged at the end.
     pub upload_pending: u64,
-    /// The production model that ran (version and weights sha256), if one did.
+    /// The production model at the end of the run (version and weights sha256), if one ran.
     pub model: Option<(String, String)>,
+    /// The candidate shadowed at the end of the run, if any.
+    pub candidate: Option<String>,
+    /// Model switches made while running (production and candidate), in order.
+    pub switches: Vec<ModelSwitch>,
+    /// Shadow mode's counters.
+    pub shadow: ShadowStats,
+    /// The assignment follower's counters (zero when it did not run).
+    pub assignments: AssignmentStats,
     /// RoadRunner maps made.
     pub roadrunner_maps: u64,
     /// What the frame assembler did.
@@ -520,6 +533,13 @@ fn publish_maps(
     }
 }
 
+/// Hands X-Racer's newest map to the RoadRunner thread (shadow mode's reference).
+fn share_latest(latest: &LatestXRacer, map: gridmap::GridMap) {
+    if let Ok(mut l) = latest.lock() {
+        *l = Some(Arc::new(map));
+    }
+}
+
 struct PerceptionOutput {
     maps: u64,
     stats: xracer::InputStats,
@@ -534,9 +554,10 @@ fn perception_thread(
     spool_tx: SyncSender<SpoolCommand>,
     (vehicle_id, layout_lidars): (String, usize),
     counters: Arc<Counters>,
+    latest: LatestXRacer,
 ) -> PerceptionOutput {
     let Some(mut xr) = xr else {
-        return external_xracer(rx, &transport, &counters);
+        return external_xracer(rx, &transport, &counters, &latest);
     };
     let period_ns = 100_000_000u64;
     let mut last_map: Option<u64> = None;
@@ -566,6 +587,7 @@ fn perception_thread(
                 data: set.encode_to_vec(),
             };
             let _ = spool_tx.try_send(SpoolCommand::Message(msg));
+            share_latest(&latest, m.map);
         }
         Err(e) => tracing::debug!("no X-Racer map at {stamp}: {e}"),
     };
@@ -667,150 +689,730 @@ struct RoadRunnerOutput {
     frames: AssemblyStats,
     stage_sum: StageTimes,
     predicted: u64,
+    shadow: ShadowStats,
 }
 
-/// The RoadRunner thread: frames from the sensor stream, the network on the newest one, its
-/// maps published and spooled with the model version, the prediction fed back as the next prior.
-fn roadrunner_thread(
-    model: ProductionModel,
+/// A model for the RoadRunner thread, swapped in between frames.
+pub(crate) enum ModelUpdate {
+    /// Run this model as production from the next frame on.
+    Production(Box<ProductionModel>),
+    /// Shadow this candidate from the next frame on (`None`: stop shadowing).
+    Candidate(Option<Box<ProductionModel>>),
+}
+
+/// Which model a switch concerns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModelRole {
+    /// The model whose maps are published.
+    Production,
+    /// The model run in shadow mode.
+    Candidate,
+}
+
+/// A model switch the RoadRunner thread made while running.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelSwitch {
+    /// Production or candidate.
+    pub role: ModelRole,
+    /// The version before (`None`: none ran).
+    pub from: Option<String>,
+    /// The version after (`None`: none runs).
+    pub to: Option<String>,
+    /// RoadRunner maps made before the switch.
+    pub after_maps: u64,
+}
+
+/// What the RoadRunner thread runs now, shared with the status task and the run report.
+#[derive(Debug, Clone, Default)]
+struct LiveModels {
+    /// Production's version and weights sha256.
+    production: Option<(String, String)>,
+    /// The candidate's version.
+    candidate: Option<String>,
+    /// The newest shadow report.
+    last_report: Option<pb::ShadowReport>,
+    /// Switches made so far.
+    switches: Vec<ModelSwitch>,
+}
+
+type SharedLive = Arc<Mutex<LiveModels>>;
+
+/// The newest X-Racer map, from the perception thread to the RoadRunner thread.
+type LatestXRacer = Arc<Mutex<Option<Arc<gridmap::GridMap>>>>;
+
+/// Loads `dir` as [`load_model`] does and checks that the vehicle has the model's cameras
+/// (`cameras`, empty: no check).
+pub fn load_checked(
+    dir: &std::path::Path,
+    device: &str,
+    cameras: &[String],
+) -> Result<ProductionModel, String> {
+    let m = load_model(dir, device)?;
+    let missing: Vec<&String> = m
+        .predictor
+        .manifest()
+        .config
+        .cameras
+        .iter()
+        .filter(|c| !cameras.is_empty() && !cameras.contains(c))
+        .collect();
+    if missing.is_empty() {
+        Ok(m)
+    } else {
+        Err(format!(
+            "the model needs camera(s) {missing:?}, which sensors.cameras ({cameras:?}) does not have"
+        ))
+    }
+}
+
+/// What the RoadRunner thread works with.
+struct RoadRunnerContext {
     xracer_config: XRacerConfig,
     rx: Receiver<(RecordedMessage, Instant)>,
+    updates: Receiver<ModelUpdate>,
     transport: Arc<Transport>,
     spool_tx: SyncSender<SpoolCommand>,
     vehicle_id: String,
     counters: Arc<Counters>,
-) -> RoadRunnerOutput {
-    let cfg = model.predictor.manifest().config.clone();
-    let mut asm = FrameAssembler::new(
-        &cfg.cameras,
-        cfg.grid_rows.max(1) as usize,
-        cfg.grid_cols.max(1) as usize,
-        cfg.resolution_m,
-        cfg.elevation_scale as f32,
-        &xracer_config,
-    );
-    let source = pb::map_source::Kind::Roadrunner(pb::ModelSource {
-        model_version: model.version.clone(),
-        artifact_sha256: model.predictor.manifest().weights_sha256.clone(),
-        shadow: false,
-    });
-    let mut out = RoadRunnerOutput {
-        frames: AssemblyStats::default(),
-        stage_sum: StageTimes::default(),
-        predicted: 0,
-    };
-    // When the due frame became due (its newest image reached the agent).
-    let mut due_since: Option<Instant> = None;
-    let feed = |asm: &mut FrameAssembler, m: &RecordedMessage| -> bool {
+    live: SharedLive,
+    latest_xracer: LatestXRacer,
+    shadow: ShadowSettings,
+}
+
+/// The production model with the source its maps carry.
+struct Running {
+    model: ProductionModel,
+    source: pb::map_source::Kind,
+}
+
+/// The shadow candidate with its own prior (its previous prediction).
+struct Candidate {
+    model: ProductionModel,
+    prior: Option<gridmap::GridMap>,
+}
+
+/// What an assembler is built for: cameras (sorted), rows, columns, resolution and elevation
+/// scale of the model it feeds.
+type AssemblerKey = (Vec<String>, usize, usize, u64, u32);
+
+fn assembler_key(m: &ProductionModel) -> AssemblerKey {
+    let c = &m.predictor.manifest().config;
+    let mut cameras = c.cameras.clone();
+    cameras.sort();
+    (
+        cameras,
+        c.grid_rows.max(1) as usize,
+        c.grid_cols.max(1) as usize,
+        c.resolution_m.to_bits(),
+        (c.elevation_scale as f32).to_bits(),
+    )
+}
+
+/// The messages an assembler needs once (extrinsics, calibrations), kept so that one built
+/// later (a model arrived, or one with another grid) starts with them.
+#[derive(Default)]
+struct StaticInputs {
+    tf_static: Vec<RecordedMessage>,
+    calibrations: BTreeMap<String, RecordedMessage>,
+}
+
+impl StaticInputs {
+    /// Most `/tf_static` messages kept (a vehicle has a handful of sensors).
+    const MAX_TF: usize = 256;
+
+    fn note(&mut self, m: &RecordedMessage) {
+        if &*m.topic == "/tf_static" {
+            if self.tf_static.len() < Self::MAX_TF
+                && !self.tf_static.iter().any(|t| t.data == m.data)
+            {
+                self.tf_static.push(m.clone());
+            }
+        } else if m.topic.starts_with("/camera/") && m.topic.ends_with("/calibration") {
+            self.calibrations.insert(m.topic.to_string(), m.clone());
+        }
+    }
+}
+
+/// The RoadRunner thread's state between messages.
+struct RoadRunnerState {
+    production: Option<Running>,
+    candidate: Option<Candidate>,
+    asm: Option<(AssemblerKey, FrameAssembler)>,
+    statics: StaticInputs,
+    /// Counters of assemblers replaced by a rebuild.
+    frames_before: AssemblyStats,
+    /// When the due frame became due (its newest image reached the agent).
+    due_since: Option<Instant>,
+    now_log: u64,
+    ended: bool,
+    reporter: ShadowReporter,
+    budget: ShadowBudget,
+    clock: Instant,
+    stage_sum: StageTimes,
+    predicted: u64,
+}
+
+fn add_stats(a: &mut AssemblyStats, b: &AssemblyStats) {
+    a.frames += b.frames;
+    a.skipped += b.skipped;
+    a.held_pose += b.held_pose;
+    a.incomplete += b.incomplete;
+    a.bad_images += b.bad_images;
+}
+
+impl RoadRunnerState {
+    fn new(ctx: &RoadRunnerContext) -> Self {
+        Self {
+            production: None,
+            candidate: None,
+            asm: None,
+            statics: StaticInputs::default(),
+            frames_before: AssemblyStats::default(),
+            due_since: None,
+            now_log: 0,
+            ended: false,
+            reporter: ShadowReporter::new(&ctx.vehicle_id, &ctx.shadow),
+            budget: ShadowBudget::new(ctx.shadow.max_load),
+            clock: Instant::now(),
+            stage_sum: StageTimes::default(),
+            predicted: 0,
+        }
+    }
+
+    /// The model frames are assembled for: production, else the candidate.
+    fn primary(&self) -> Option<&ProductionModel> {
+        self.production
+            .as_ref()
+            .map(|p| &p.model)
+            .or(self.candidate.as_ref().map(|c| &c.model))
+    }
+
+    /// Builds the assembler for the primary model when there is none or it was built for
+    /// another layout, seeded with the static inputs seen so far.
+    fn ensure_assembler(&mut self, ctx: &RoadRunnerContext) {
+        if self.primary().is_none() {
+            if let Some((_, old)) = self.asm.take() {
+                add_stats(&mut self.frames_before, &old.stats());
+            }
+            return;
+        }
+        let Some(model) = self.primary() else {
+            return;
+        };
+        let key = assembler_key(model);
+        if self.asm.as_ref().is_some_and(|(k, _)| *k == key) {
+            return;
+        }
+        let cfg = model.predictor.manifest().config.clone();
+        let mut asm = FrameAssembler::new(
+            &cfg.cameras,
+            cfg.grid_rows.max(1) as usize,
+            cfg.grid_cols.max(1) as usize,
+            cfg.resolution_m,
+            cfg.elevation_scale as f32,
+            &ctx.xracer_config,
+        );
+        for m in self
+            .statics
+            .tf_static
+            .iter()
+            .chain(self.statics.calibrations.values())
+        {
+            let _ = asm.feed(m);
+        }
+        if let Some((_, old)) = self.asm.replace((key, asm)) {
+            add_stats(&mut self.frames_before, &old.stats());
+        }
+        self.due_since = None;
+    }
+
+    fn feed(&mut self, ctx: &RoadRunnerContext, m: &RecordedMessage, arrived: Instant) {
+        self.now_log = m.log_time_ns;
+        self.statics.note(m);
+        if &*m.topic == "/odom"
+            && let Ok(o) = pb::Odometry::decode(m.data.as_slice())
+        {
+            self.reporter.note_odometer(o.distance_travelled_m);
+        }
+        let Some((_, asm)) = self.asm.as_mut() else {
+            return;
+        };
         let was_due = asm.due_stamp();
         if let Err(e) = asm.feed(m) {
-            counters.reject(
+            ctx.counters.reject(
                 "malformed",
                 &format!("on `{}` (RoadRunner input): {e}", m.topic),
             );
         }
-        asm.due_stamp() != was_due
-    };
-    while let Ok((m, arrived)) = rx.recv() {
-        let mut now_log = m.log_time_ns;
-        if feed(&mut asm, &m) {
-            due_since = Some(arrived);
+        if asm.due_stamp() != was_due {
+            self.due_since = Some(arrived);
         }
-        // Everything that queued during the last prediction: only the newest frame runs.
-        while let Ok((m, arrived)) = rx.try_recv() {
-            now_log = m.log_time_ns;
-            if feed(&mut asm, &m) {
-                due_since = Some(arrived);
+    }
+
+    /// Feeds everything queued; notes when the input has ended.
+    fn drain(&mut self, ctx: &RoadRunnerContext) {
+        loop {
+            match ctx.rx.try_recv() {
+                Ok((m, arrived)) => self.feed(ctx, &m, arrived),
+                Err(std::sync::mpsc::TryRecvError::Empty) => return,
+                Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                    self.ended = true;
+                    return;
+                }
             }
         }
+    }
+
+    fn take_ready(&mut self, ctx: &RoadRunnerContext) -> Option<AssembledFrame> {
+        let now_log = self.now_log;
+        let (_, asm) = self.asm.as_mut()?;
         let bad_before = asm.stats().bad_images;
         let ready = asm.take_ready(now_log);
         let bad = asm.stats().bad_images - bad_before;
         if bad > 0 {
-            counters.reject(
+            ctx.counters.reject(
                 "undecodable_image",
                 &format!("{bad} camera image(s) of the frame at {now_log} ns do not decode; the frame runs without them"),
             );
         }
-        let Some(frame) = ready else {
-            continue;
-        };
-        let arrived = due_since.take().unwrap_or_else(Instant::now);
-        let Some(map) = run_frame(&model.predictor, &mut asm, frame, &mut out, &counters) else {
-            continue;
-        };
-        let set = map.to_map_set(
-            xracer::ODOM_FRAME,
-            &vehicle_id,
-            source.clone(),
-            out.predicted,
-            xracer::XRacerMaps::encoding,
-        );
-        publish_maps(
-            &transport.roadrunner,
-            &set,
-            || map.to_grid(xracer::ODOM_FRAME).encode_to_vec(),
-            &counters,
-        );
-        counters.roadrunner_maps.fetch_add(1, Ordering::Relaxed);
-        counters.record_latency(arrived.elapsed().as_secs_f32() * 1e3);
-        let msg = RecordedMessage {
-            topic: ROADRUNNER_MAP_TOPIC.into(),
-            schema_name: pb::MapSet::full_name().into(),
-            message_encoding: gridmap::recording::PROTOBUF_ENCODING.into(),
-            // The input's clock (see the X-Racer maps in `perception_thread`).
-            log_time_ns: now_log,
-            publish_time_ns: now_log,
-            sequence: 0,
-            data: set.encode_to_vec(),
-        };
-        let _ = spool_tx.try_send(SpoolCommand::Message(msg));
+        ready
     }
-    out.frames = asm.stats();
-    out
-}
 
-/// One frame through the network: the prediction as a map (remembered as the next prior), or
-/// `None` with the failure counted.
-fn run_frame(
-    predictor: &Predictor,
-    asm: &mut FrameAssembler,
-    frame: AssembledFrame,
-    out: &mut RoadRunnerOutput,
-    counters: &Counters,
-) -> Option<gridmap::GridMap> {
-    let p = match predictor.predict(&frame.frame) {
-        Ok(p) => p,
-        Err(e) => {
-            counters.reject(
-                "roadrunner_frame",
-                &format!("frame {}: {e}", frame.frame.stamp_ns),
+    fn live(ctx: &RoadRunnerContext) -> std::sync::MutexGuard<'_, LiveModels> {
+        ctx.live
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    fn set_production(&mut self, ctx: &RoadRunnerContext, model: ProductionModel) {
+        let source = pb::map_source::Kind::Roadrunner(pb::ModelSource {
+            model_version: model.version.clone(),
+            artifact_sha256: model.predictor.manifest().weights_sha256.clone(),
+            shadow: false,
+        });
+        Self::live(ctx).production = Some((
+            model.version.clone(),
+            model.predictor.manifest().weights_sha256.clone(),
+        ));
+        self.production = Some(Running { model, source });
+    }
+
+    /// Takes `model` as the candidate if its cameras are the frames' (it runs on the frames
+    /// assembled for production); otherwise refuses it, counted.
+    fn set_candidate(&mut self, ctx: &RoadRunnerContext, model: Option<ProductionModel>) {
+        let model = model.filter(|m| match &self.production {
+            Some(p) if assembler_key(&p.model).0 != assembler_key(m).0 => {
+                ctx.counters.reject(
+                    "shadow_refused",
+                    &format!(
+                        "candidate {} needs cameras {:?}, production {} runs on {:?}; not shadowed",
+                        m.version,
+                        m.predictor.manifest().config.cameras,
+                        p.model.version,
+                        p.model.predictor.manifest().config.cameras
+                    ),
+                );
+                false
+            }
+            _ => true,
+        });
+        Self::live(ctx).candidate = model.as_ref().map(|m| m.version.clone());
+        self.candidate = model.map(|model| Candidate { model, prior: None });
+    }
+
+    fn record_switch(
+        &self,
+        ctx: &RoadRunnerContext,
+        role: ModelRole,
+        from: Option<String>,
+        to: Option<String>,
+    ) {
+        if from == to {
+            return;
+        }
+        tracing::info!(
+            ?role,
+            ?from,
+            ?to,
+            "roadrunner: model switched between frames"
+        );
+        Self::live(ctx).switches.push(ModelSwitch {
+            role,
+            from,
+            to,
+            after_maps: ctx.counters.roadrunner_maps.load(Ordering::Relaxed),
+        });
+    }
+
+    /// Swaps in what the follower loaded. The open report window is closed first: a report
+    /// describes one production and one candidate.
+    fn apply_updates(&mut self, ctx: &RoadRunnerContext) {
+        while let Ok(update) = ctx.updates.try_recv() {
+            if let Some(r) = self.reporter.close(0) {
+                self.publish_report(ctx, r);
+            }
+            match update {
+                ModelUpdate::Production(model) => {
+                    let from = self.production.as_ref().map(|p| p.model.version.clone());
+                    let to = Some(model.version.clone());
+                    self.set_production(ctx, *model);
+                    self.record_switch(ctx, ModelRole::Production, from, to);
+                    // The running candidate must still fit the new production's frames.
+                    if let Some(c) = self.candidate.take() {
+                        let from = Some(c.model.version.clone());
+                        self.set_candidate(ctx, Some(c.model));
+                        let to = self.candidate.as_ref().map(|c| c.model.version.clone());
+                        self.record_switch(ctx, ModelRole::Candidate, from, to);
+                    }
+                }
+                ModelUpdate::Candidate(model) => {
+                    let from = self.candidate.as_ref().map(|c| c.model.version.clone());
+                    self.set_candidate(ctx, model.map(|m| *m));
+                    let to = self.candidate.as_ref().map(|c| c.model.version.clone());
+                    self.record_switch(ctx, ModelRole::Candidate, from, to);
+                }
+            }
+            self.ensure_assembler(ctx);
+        }
+    }
+
+    fn publish_report(&mut self, ctx: &RoadRunnerContext, report: pb::ShadowReport) {
+        let bytes = report.encode_to_vec();
+        let put = ctx
+            .transport
+            .session
+            .put(ctx.transport.keys.shadow_report(), bytes.clone())
+            .encoding(crate::transport::protobuf_encoding(
+                pb::ShadowReport::full_name().as_str(),
+            ))
+            .wait();
+        if let Err(e) = put {
+            ctx.counters.publish_errors.fetch_add(1, Ordering::Relaxed);
+            tracing::debug!("shadow report not published: {e}");
+        }
+        // Spooled at the input's clock, so the hub gets the report (and its events' clips)
+        // with the segment that holds them.
+        let msg = RecordedMessage {
+            topic: crate::shadow::SHADOW_REPORT_TOPIC.into(),
+            schema_name: pb::ShadowReport::full_name().into(),
+            message_encoding: gridmap::recording::PROTOBUF_ENCODING.into(),
+            log_time_ns: self.now_log,
+            publish_time_ns: self.now_log,
+            sequence: 0,
+            data: bytes,
+        };
+        let _ = ctx.spool_tx.try_send(SpoolCommand::Message(msg));
+        Self::live(ctx).last_report = Some(report);
+    }
+
+    /// One frame: production first (published), then the candidate if the budget allows, then
+    /// both scored against X-Racer and the report window advanced.
+    fn process(&mut self, ctx: &RoadRunnerContext, mut frame: AssembledFrame) {
+        let stamp = frame.frame.stamp_ns;
+        let pose = frame.pose;
+        let arrived = self.due_since.take().unwrap_or_else(Instant::now);
+        let mut production_map: Option<(gridmap::GridMap, f64)> = None;
+        if let (Some(p), Some((_, asm))) = (&self.production, self.asm.as_mut()) {
+            let t0 = Instant::now();
+            match p.model.predictor.predict(&frame.frame) {
+                Ok(pred) => {
+                    let ms = t0.elapsed().as_secs_f64() * 1e3;
+                    let t = &pred.times;
+                    let s = &mut self.stage_sum;
+                    s.prepare_ms += t.prepare_ms;
+                    s.trunk_ms += t.trunk_ms;
+                    s.lift_ms += t.lift_ms;
+                    s.splat_ms += t.splat_ms;
+                    s.lidar_ms += t.lidar_ms;
+                    s.decoders_ms += t.decoders_ms;
+                    s.median_ms += t.median_ms;
+                    self.predicted += 1;
+                    match asm.prediction_map(pose, stamp, pred.elevation, pred.traversability) {
+                        Ok(map) => {
+                            publish_production(ctx, &map, &p.source, self.predicted, self.now_log);
+                            ctx.counters
+                                .record_latency(arrived.elapsed().as_secs_f32() * 1e3);
+                            production_map = Some((map, ms));
+                        }
+                        Err(e) => ctx.counters.reject("roadrunner_frame", &e),
+                    }
+                }
+                Err(e) => ctx
+                    .counters
+                    .reject("roadrunner_frame", &format!("frame {stamp}: {e}")),
+            }
+        }
+        // Shadow only once production's map is out, and only if no newer frame is already due.
+        let mut candidate_map: Option<(gridmap::GridMap, f64)> = None;
+        let candidate_installed = self.candidate.is_some();
+        if candidate_installed {
+            self.drain(ctx);
+            let newer_due = self
+                .asm
+                .as_ref()
+                .is_some_and(|(_, a)| a.due_stamp().is_some());
+            let decision = self
+                .budget
+                .decide(self.clock.elapsed().as_secs_f64(), newer_due);
+            if decision == ShadowDecision::Run {
+                candidate_map = self.run_candidate(ctx, &mut frame);
+            } else {
+                self.reporter.skipped(decision);
+            }
+        }
+        self.score(
+            ctx,
+            stamp,
+            production_map,
+            candidate_map,
+            candidate_installed,
+        );
+        if let Some(r) = self.reporter.take_due(stamp) {
+            self.publish_report(ctx, r);
+        }
+    }
+
+    /// The candidate on `frame`, with its own prior; its map stays inside the agent.
+    fn run_candidate(
+        &mut self,
+        ctx: &RoadRunnerContext,
+        frame: &mut AssembledFrame,
+    ) -> Option<(gridmap::GridMap, f64)> {
+        let c = self.candidate.as_mut()?;
+        let cfg = &c.model.predictor.manifest().config;
+        let geometry = gridmap::GridGeometry::new(
+            cfg.grid_rows.max(1) as usize,
+            cfg.grid_cols.max(1) as usize,
+            cfg.resolution_m,
+            frame.pose,
+            gridmap::MapFrame::RobotCentric,
+        )
+        .ok()?;
+        let stamp = frame.frame.stamp_ns;
+        frame.frame.prior_elevation = c.prior.as_ref().and_then(|m| {
+            crate::shadow::prior_from(m, &geometry, stamp, cfg.elevation_scale as f32)
+        });
+        let t0 = Instant::now();
+        let result = c.model.predictor.predict(&frame.frame);
+        let cost = t0.elapsed();
+        self.budget.spent(cost.as_secs_f64());
+        let pred = match result {
+            Ok(p) => p,
+            Err(e) => {
+                ctx.counters.reject(
+                    "shadow_frame",
+                    &format!("candidate {} on frame {stamp}: {e}", c.model.version),
+                );
+                return None;
+            }
+        };
+        let mut map = gridmap::GridMap::new(geometry, stamp);
+        let layers = map
+            .add_layer_data("elevation", gridmap::LayerKind::Height, pred.elevation)
+            .and_then(|()| {
+                map.add_layer_data(
+                    "traversability",
+                    gridmap::LayerKind::Scalar,
+                    pred.traversability,
+                )
+            });
+        if let Err(e) = layers {
+            ctx.counters.reject(
+                "shadow_frame",
+                &format!("candidate {} on frame {stamp}: {e}", c.model.version),
             );
             return None;
         }
-    };
-    let t = &p.times;
-    let s = &mut out.stage_sum;
-    s.prepare_ms += t.prepare_ms;
-    s.trunk_ms += t.trunk_ms;
-    s.lift_ms += t.lift_ms;
-    s.splat_ms += t.splat_ms;
-    s.lidar_ms += t.lidar_ms;
-    s.decoders_ms += t.decoders_ms;
-    s.median_ms += t.median_ms;
-    out.predicted += 1;
-    match asm.prediction_map(
-        frame.pose,
-        frame.frame.stamp_ns,
-        p.elevation,
-        p.traversability,
+        c.prior = Some(map.clone());
+        Some((map, cost.as_secs_f64() * 1e3))
+    }
+
+    /// Both models against the newest X-Racer map of the frame's time, and against each other.
+    fn score(
+        &mut self,
+        ctx: &RoadRunnerContext,
+        stamp: u64,
+        production: Option<(gridmap::GridMap, f64)>,
+        candidate: Option<(gridmap::GridMap, f64)>,
+        candidate_installed: bool,
     ) {
-        Ok(m) => Some(m),
-        Err(e) => {
-            counters.reject("roadrunner_frame", &e);
-            None
+        if production.is_none() && candidate.is_none() {
+            return;
+        }
+        let max_age = ctx.shadow.reference_max_age_ns;
+        let xracer = ctx
+            .latest_xracer
+            .lock()
+            .ok()
+            .and_then(|l| l.clone())
+            .filter(|x| x.timestamp_ns().abs_diff(stamp) <= max_age);
+        let min_rel = ctx.shadow.min_reliability;
+        let reference = |g: &gridmap::GridGeometry| {
+            xracer
+                .as_ref()
+                .and_then(|x| Reference::on_grid(x, g, min_rel).ok())
+        };
+        let p_ref = production
+            .as_ref()
+            .and_then(|(m, _)| reference(m.geometry()));
+        let c_ref = match (&candidate, &production) {
+            (Some((c, _)), Some((p, _))) if c.geometry() == p.geometry() => p_ref.clone(),
+            (Some((c, _)), _) => reference(c.geometry()),
+            _ => None,
+        };
+        let versions = (
+            self.production.as_ref().map(|p| p.model.version.clone()),
+            self.candidate.as_ref().map(|c| c.model.version.clone()),
+        );
+        let p = production
+            .as_ref()
+            .zip(versions.0.as_deref())
+            .and_then(|(x, v)| model_frame(x, v, p_ref.as_ref()));
+        let c = candidate
+            .as_ref()
+            .zip(versions.1.as_deref())
+            .and_then(|(x, v)| model_frame(x, v, c_ref.as_ref()));
+        let candidate_frame = match c {
+            Some(f) => CandidateFrame::Ran(f),
+            None if candidate_installed => CandidateFrame::Skipped,
+            None => CandidateFrame::None,
+        };
+        if let Err(e) = self.reporter.frame(stamp, p, candidate_frame) {
+            ctx.counters.reject("shadow_score", &e.to_string());
+        }
+        if let (Some((pm, _)), Some((cm, _))) = (&production, &candidate) {
+            let fatal = ctx.shadow.fatal_risk;
+            let d = match (pm.layer("traversability"), cm.layer("traversability")) {
+                (Ok(pt), Ok(ct)) if pm.geometry() == cm.geometry() => {
+                    Some(Disagreement::between(pt, ct, fatal))
+                }
+                (Ok(pt), _) => {
+                    let moved =
+                        cm.resample(pm.geometry(), gridmap::resample::Interpolation::Nearest);
+                    moved
+                        .layer("traversability")
+                        .ok()
+                        .map(|ct| Disagreement::between(pt, ct, fatal))
+                }
+                _ => None,
+            };
+            if let Some(d) = d
+                && let Some(e) = self.reporter.disagreement(stamp, &d)
+            {
+                tracing::info!(
+                    score = e.score,
+                    "shadow: disagreement event at {stamp} ns: {}",
+                    e.reason
+                );
+            }
         }
     }
+
+    fn output(&self) -> RoadRunnerOutput {
+        let mut frames = self.frames_before;
+        if let Some((_, asm)) = &self.asm {
+            add_stats(&mut frames, &asm.stats());
+        }
+        RoadRunnerOutput {
+            frames,
+            stage_sum: self.stage_sum.clone(),
+            predicted: self.predicted,
+            shadow: self.reporter.stats(),
+        }
+    }
+}
+
+/// A model's map of a frame as the reporter takes it.
+fn model_frame<'a>(
+    (map, ms): &'a (gridmap::GridMap, f64),
+    version: &'a str,
+    reference: Option<&'a Reference>,
+) -> Option<ModelFrame<'a>> {
+    let g = map.geometry();
+    Some(ModelFrame {
+        version,
+        rows: g.rows(),
+        cols: g.cols(),
+        resolution_m: g.resolution(),
+        traversability: map.layer("traversability").ok()?,
+        elevation: map.layer("elevation").ok()?,
+        latency_ms: *ms,
+        reference,
+    })
+}
+
+/// Publishes and spools production's map of a frame.
+fn publish_production(
+    ctx: &RoadRunnerContext,
+    map: &gridmap::GridMap,
+    source: &pb::map_source::Kind,
+    sequence: u64,
+    now_log: u64,
+) {
+    let set = map.to_map_set(
+        xracer::ODOM_FRAME,
+        &ctx.vehicle_id,
+        source.clone(),
+        sequence,
+        xracer::XRacerMaps::encoding,
+    );
+    publish_maps(
+        &ctx.transport.roadrunner,
+        &set,
+        || map.to_grid(xracer::ODOM_FRAME).encode_to_vec(),
+        &ctx.counters,
+    );
+    ctx.counters.roadrunner_maps.fetch_add(1, Ordering::Relaxed);
+    let msg = RecordedMessage {
+        topic: ROADRUNNER_MAP_TOPIC.into(),
+        schema_name: pb::MapSet::full_name().into(),
+        message_encoding: gridmap::recording::PROTOBUF_ENCODING.into(),
+        // The input's clock (see the X-Racer maps in `perception_thread`).
+        log_time_ns: now_log,
+        publish_time_ns: now_log,
+        sequence: 0,
+        data: set.encode_to_vec(),
+    };
+    let _ = ctx.spool_tx.try_send(SpoolCommand::Message(msg));
+}
+
+/// The RoadRunner thread: frames from the sensor stream, production on the newest one (its
+/// maps published and spooled with the model version, the prediction fed back as the next
+/// prior), the candidate in shadow beside it, the models swapped between frames as the
+/// follower delivers them.
+fn roadrunner_thread(
+    ctx: RoadRunnerContext,
+    production: Option<ProductionModel>,
+    candidate: Option<ProductionModel>,
+) -> RoadRunnerOutput {
+    let mut st = RoadRunnerState::new(&ctx);
+    if let Some(p) = production {
+        st.set_production(&ctx, p);
+    }
+    if candidate.is_some() {
+        st.set_candidate(&ctx, candidate);
+    }
+    st.ensure_assembler(&ctx);
+    loop {
+        st.apply_updates(&ctx);
+        match ctx.rx.recv_timeout(Duration::from_millis(50)) {
+            Ok((m, arrived)) => st.feed(&ctx, &m, arrived),
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+        // Everything that queued during the last prediction: only the newest frame runs.
+        st.drain(&ctx);
+        while let Some(frame) = st.take_ready(&ctx) {
+            st.process(&ctx, frame);
+        }
+        if st.ended {
+            break;
+        }
+    }
+    if let Some(r) = st.reporter.close(0) {
+        st.publish_report(&ctx, r);
+    }
+    st.output()
 }
 
 /// How one run goes: the spool's drive id, X-Racer's configuration, the model, and how long to
@@ -822,7 +1424,11 @@ pub struct RunOptions {
     /// X-Racer's configuration.
     pub xracer: XRacerConfig,
     /// The production model's artifact directory; `None`: the configuration's production slot.
+    /// A directory given here pins production: the agent does not follow assignments.
     pub model_dir: Option<PathBuf>,
+    /// A candidate's artifact directory to shadow from the start (`rr-edge run --candidate`);
+    /// an assignment replaces it.
+    pub candidate_dir: Option<PathBuf>,
     /// After the input ends, keep serving the spool until the hub has acknowledged every
     /// segment or this long has passed (zero: stop at once).
     pub linger: Duration,
@@ -835,6 +1441,7 @@ fn external_xracer(
     rx: Receiver<RecordedMessage>,
     transport: &Transport,
     counters: &Counters,
+    latest: &LatestXRacer,
 ) -> PerceptionOutput {
     let mut maps = 0u64;
     for m in rx {
@@ -865,10 +1472,40 @@ fn external_xracer(
             || x.map.to_grid(xracer::ODOM_FRAME).encode_to_vec(),
             counters,
         );
+        share_latest(latest, x.map);
     }
     PerceptionOutput {
         maps,
         stats: xracer::InputStats::default(),
+    }
+}
+
+/// Loads a model directory at start (production or a `--candidate`), off the async threads;
+/// a model that does not load is counted under `reason` and the agent goes on without it.
+async fn load_at_start(
+    config: &EdgeConfig,
+    dir: PathBuf,
+    reason: &str,
+    counters: &Counters,
+) -> Result<Option<ProductionModel>, AgentError> {
+    let d = dir.clone();
+    let device = config.model.device.clone();
+    let cameras = config.sensors.cameras.clone();
+    match tokio::task::spawn_blocking(move || load_checked(&d, &device, &cameras)).await {
+        Ok(Ok(m)) => {
+            tracing::info!(version = %m.version, "model loaded from {}", dir.display());
+            Ok(Some(m))
+        }
+        Ok(Err(e)) => {
+            let what = if reason == "model_load" {
+                "running X-Racer only"
+            } else {
+                "not shadowed"
+            };
+            counters.reject(reason, &format!("{}: {e}; {what}", dir.display()));
+            Ok(None)
+        }
+        Err(_) => Err(AgentError::Thread("model load")),
     }
 }
 
@@ -884,6 +1521,7 @@ pub async fn run(
         drive_id,
         xracer: xracer_config,
         model_dir,
+        candidate_dir,
         linger,
     } = options;
     let (spool, spool_open) = Spooler::open(config.spool_config(&drive_id))?;
@@ -918,53 +1556,51 @@ pub async fn run(
     ));
     // No model is no reason to stop: X-Racer still maps and the spool still records, and the
     // hub can install one. Loading happens before the transport so a slow load delays no map.
-    let model = if input == Input::Idle {
-        None
+    let pinned = model_dir.is_some();
+    let (model, candidate) = if input == Input::Idle {
+        (None, None)
     } else {
         let dir = model_dir.unwrap_or_else(|| production_slot(&config.model.slot_dir));
-        if dir.exists() {
-            let d = dir.clone();
-            let device = config.model.device.clone();
-            match tokio::task::spawn_blocking(move || load_model(&d, &device)).await {
-                Ok(Ok(m)) => {
-                    let layout = &config.sensors.cameras;
-                    let missing: Vec<&String> = m
-                        .predictor
-                        .manifest()
-                        .config
-                        .cameras
-                        .iter()
-                        .filter(|c| !layout.is_empty() && !layout.contains(c))
-                        .collect();
-                    if missing.is_empty() {
-                        tracing::info!(version = %m.version, "production model loaded from {}", dir.display());
-                        Some(m)
-                    } else {
-                        counters.reject(
-                            "model_load",
-                            &format!(
-                                "{}: the model needs camera(s) {missing:?}, which sensors.cameras ({layout:?}) does not have; running X-Racer only",
-                                dir.display()
-                            ),
-                        );
-                        None
-                    }
-                }
-                Ok(Err(e)) => {
-                    counters.reject(
-                        "model_load",
-                        &format!("{}: {e}; running X-Racer only", dir.display()),
-                    );
-                    None
-                }
-                Err(_) => return Err(AgentError::Thread("model load")),
-            }
+        let model = if dir.exists() {
+            load_at_start(&config, dir, "model_load", &counters).await?
         } else {
             tracing::warn!(
                 "no production model at {}: running X-Racer only until one is installed",
                 dir.display()
             );
             None
+        };
+        let candidate = match candidate_dir {
+            Some(dir) => load_at_start(&config, dir, "shadow_refused", &counters).await?,
+            None => None,
+        };
+        (model, candidate)
+    };
+    let follow_key = if input == Input::Idle {
+        None
+    } else if !config.model.follow_assignments {
+        tracing::info!(
+            "rollout: [model] follow_assignments = false: the hub's assignments are not followed"
+        );
+        None
+    } else if pinned {
+        tracing::info!(
+            "rollout: production pinned by --model: the hub's assignments are not followed"
+        );
+        None
+    } else {
+        match crate::models::trusted_key(&config.model) {
+            Ok(k) => Some(k),
+            Err(crate::models::ModelError::NoTrustedKey) => {
+                tracing::info!(
+                    "rollout: [model] names no trusted_key: the hub's assignments are not followed (nothing could be verified)"
+                );
+                None
+            }
+            Err(e) => {
+                tracing::warn!("rollout: {e}; the hub's assignments are not followed");
+                None
+            }
         }
     };
     let model_id = model.as_ref().map(|m| {
@@ -1021,24 +1657,50 @@ pub async fn run(
         ack_sink,
     )
     .await?;
-    let (rr_tx, rr_handle) = match model {
-        Some(model) => {
-            let (tx, rx) = sync_channel::<(RecordedMessage, Instant)>(256);
-            let transport = transport.clone();
-            let spool_tx = spool_tx.clone();
-            let counters = counters.clone();
-            let vehicle = config.vehicle.id.clone();
-            let xc = xracer_config.clone();
-            let h = std::thread::Builder::new()
-                .name("roadrunner".into())
-                .spawn(move || {
-                    roadrunner_thread(model, xc, rx, transport, spool_tx, vehicle, counters)
-                })
-                .map_err(|_| AgentError::Thread("roadrunner"))?;
-            (Some(tx), Some(h))
-        }
-        None => (None, None),
+    let live: SharedLive = Arc::new(Mutex::new(LiveModels {
+        production: model_id.clone(),
+        ..LiveModels::default()
+    }));
+    let latest_xracer: LatestXRacer = Arc::default();
+    let follower_counters = Arc::new(FollowerCounters::default());
+    let (updates_tx, updates_rx) = std::sync::mpsc::channel::<ModelUpdate>();
+    // The RoadRunner thread runs when a model does or one may arrive by assignment.
+    let (rr_tx, rr_handle) = if model.is_some() || candidate.is_some() || follow_key.is_some() {
+        let (tx, rx) = sync_channel::<(RecordedMessage, Instant)>(256);
+        let ctx = RoadRunnerContext {
+            xracer_config: xracer_config.clone(),
+            rx,
+            updates: updates_rx,
+            transport: transport.clone(),
+            spool_tx: spool_tx.clone(),
+            vehicle_id: config.vehicle.id.clone(),
+            counters: counters.clone(),
+            live: live.clone(),
+            latest_xracer: latest_xracer.clone(),
+            shadow: ShadowSettings::from_section(&config.shadow),
+        };
+        let h = std::thread::Builder::new()
+            .name("roadrunner".into())
+            .spawn(move || roadrunner_thread(ctx, model, candidate))
+            .map_err(|_| AgentError::Thread("roadrunner"))?;
+        (Some(tx), Some(h))
+    } else {
+        (None, None)
     };
+    let follower = follow_key.map(|trusted_key| {
+        let f = Follower {
+            session: transport.session.clone(),
+            config: config.clone(),
+            trusted_key,
+            updates: updates_tx,
+            counters: counters.clone(),
+            stats: follower_counters.clone(),
+            production: model_id
+                .as_ref()
+                .and_then(|(v, _)| v.parse::<model_registry::VersionId>().ok()),
+        };
+        tokio::spawn(f.run())
+    });
     let perception_handle = {
         let transport = transport.clone();
         let spool_tx = spool_tx.clone();
@@ -1046,7 +1708,17 @@ pub async fn run(
         let ids = (config.vehicle.id.clone(), config.sensors.lidars.len());
         std::thread::Builder::new()
             .name("perception".into())
-            .spawn(move || perception_thread(xr, perc_rx, transport, spool_tx, ids, counters))
+            .spawn(move || {
+                perception_thread(
+                    xr,
+                    perc_rx,
+                    transport,
+                    spool_tx,
+                    ids,
+                    counters,
+                    latest_xracer,
+                )
+            })
             .map_err(|_| AgentError::Thread("perception"))?
     };
     let dispatcher = Arc::new(Dispatcher {
@@ -1066,10 +1738,7 @@ pub async fn run(
         let stats = spool_stats.clone();
         let config = config.clone();
         let stop = stop.clone();
-        let production = model_id
-            .as_ref()
-            .map(|(v, _)| v.clone())
-            .unwrap_or_default();
+        let live = live.clone();
         let last_seen = last_seen.clone();
         let idle = input == Input::Idle;
         tokio::spawn(async move {
@@ -1081,6 +1750,19 @@ pub async fn run(
                 let s = stats.lock().map(|s| *s).unwrap_or_default();
                 let maps = counters.maps_published.load(Ordering::Relaxed);
                 let dt = last.elapsed().as_secs_f64().max(1e-3);
+                let (production, candidate, last_report) = {
+                    let l = live
+                        .lock()
+                        .unwrap_or_else(std::sync::PoisonError::into_inner);
+                    (
+                        l.production
+                            .as_ref()
+                            .map(|(v, _)| v.clone())
+                            .unwrap_or_default(),
+                        l.candidate.clone().unwrap_or_default(),
+                        l.last_report.clone(),
+                    )
+                };
                 let status =
                     pb::VehicleStatus {
                         vehicle_id: config.vehicle.id.clone(),
@@ -1090,7 +1772,9 @@ pub async fn run(
                         spool_bytes_pending: s.pending_bytes,
                         spool_quota_bytes: quota_bytes,
                         map_rate_hz: (maps - last_maps) as f64 / dt,
-                        production_model: production.clone(),
+                        production_model: production,
+                        candidate_model: candidate,
+                        last_shadow_report: last_report,
                         warnings: counters
                             .reasons()
                             .iter()
@@ -1182,6 +1866,10 @@ pub async fn run(
     } else {
         linger
     };
+    // No model changes while the threads drain.
+    if let Some(f) = &follower {
+        f.abort();
+    }
     // Drain: closing the dispatcher's senders ends perception and RoadRunner, whose last maps
     // still go to the spool; the spool thread lives on through the ack slot's sender.
     drop(dispatcher);
@@ -1237,6 +1925,10 @@ pub async fn run(
         let _ = t.close().await;
     }
     let latencies = counters.latencies_ms();
+    let live = live
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .clone();
     Ok(RunReport {
         spool_open,
         received: counters.received.load(Ordering::Relaxed),
@@ -1249,7 +1941,11 @@ pub async fn run(
         upload_bytes: upload_counters.bytes_served.load(Ordering::Relaxed),
         upload_acks: upload_counters.acks.load(Ordering::Relaxed),
         upload_pending: spool_final.pending_segments,
-        model: model_id,
+        model: live.production,
+        candidate: live.candidate,
+        switches: live.switches,
+        shadow: rr.as_ref().map(|r| r.shadow).unwrap_or_default(),
+        assignments: follower_counters.snapshot(),
         roadrunner_maps: counters.roadrunner_maps.load(Ordering::Relaxed),
         frames: rr.as_ref().map(|r| r.frames).unwrap_or_default(),
         latency_p50_ms: percentile(&latencies, 0.50),

@@ -61,6 +61,9 @@ pub struct EdgeConfig {
     /// The geometric reference stack.
     #[serde(default)]
     pub xracer: XRacerSection,
+    /// Shadow mode: the candidate model beside production, and the shadow reports.
+    #[serde(default)]
+    pub shadow: ShadowSection,
 }
 
 /// Where X-Racer's maps come from.
@@ -231,10 +234,101 @@ pub struct ModelSection {
     /// A file holding the hub's public key in hex, instead of `trusted_key`.
     #[serde(default)]
     pub trusted_key_file: Option<PathBuf>,
+    /// Follow the hub's signed assignments for the vehicle's group (`hub/assignments/<group>`):
+    /// install and switch to the assigned production model and shadow the candidate.
+    #[serde(default = "yes")]
+    pub follow_assignments: bool,
 }
 
 fn default_device() -> String {
     "cpu".into()
+}
+
+/// `[shadow]`: how the candidate runs beside production and how it is reported.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShadowSection {
+    /// Most of the wall time the candidate's inference may take, 0 to 1 (0: never shadow).
+    #[serde(default = "default_max_load")]
+    pub max_load: f64,
+    /// A report window closes after this many metres driven ...
+    #[serde(default = "default_report_m")]
+    pub report_every_m: f64,
+    /// ... or this many seconds of sensor time, whichever comes first.
+    #[serde(default = "default_report_s")]
+    pub report_every_s: f64,
+    /// X-Racer cells at or above this reliability are the reference (the evaluation's
+    /// threshold for hindsight labels).
+    #[serde(default = "default_min_reliability")]
+    pub min_reliability: f64,
+    /// The newest X-Racer map is the reference of a frame only when it is at most this far
+    /// from the frame's time, seconds.
+    #[serde(default = "default_reference_age_s")]
+    pub reference_max_age_s: f64,
+    /// Width of the hazard agreement's distance bands, metres (a whole number of 1 m bands).
+    #[serde(default = "default_band_m")]
+    pub band_m: f64,
+    /// A disagreement event when this share of the cells that either model calls a hazard
+    /// differ between them ...
+    #[serde(default = "default_event_share")]
+    pub event_hazard_share: f64,
+    /// ... among at least this many such cells ...
+    #[serde(default = "default_event_cells")]
+    pub event_min_hazard_cells: u64,
+    /// ... or when their traversability differs by this mean squared error.
+    #[serde(default = "default_event_mse")]
+    pub event_traversability_mse: f64,
+    /// The clip of an event spans this many seconds before and after it.
+    #[serde(default = "default_clip_s")]
+    pub clip_s: f64,
+}
+
+fn default_max_load() -> f64 {
+    0.5
+}
+fn default_report_m() -> f64 {
+    10.0
+}
+fn default_report_s() -> f64 {
+    10.0
+}
+fn default_min_reliability() -> f64 {
+    0.5
+}
+fn default_reference_age_s() -> f64 {
+    0.5
+}
+fn default_band_m() -> f64 {
+    5.0
+}
+fn default_event_share() -> f64 {
+    0.5
+}
+fn default_event_cells() -> u64 {
+    20
+}
+fn default_event_mse() -> f64 {
+    0.05
+}
+fn default_clip_s() -> f64 {
+    5.0
+}
+
+impl Default for ShadowSection {
+    fn default() -> Self {
+        Self {
+            max_load: default_max_load(),
+            report_every_m: default_report_m(),
+            report_every_s: default_report_s(),
+            min_reliability: default_min_reliability(),
+            reference_max_age_s: default_reference_age_s(),
+            band_m: default_band_m(),
+            event_hazard_share: default_event_share(),
+            event_min_hazard_cells: default_event_cells(),
+            event_traversability_mse: default_event_mse(),
+            clip_s: default_clip_s(),
+        }
+    }
 }
 
 /// `[publish]`.
@@ -352,6 +446,54 @@ impl EdgeConfig {
                 format!("`{}`: use `cpu` or `cuda`", self.model.device),
             ));
         }
+        let sh = &self.shadow;
+        if !(sh.max_load.is_finite() && (0.0..=1.0).contains(&sh.max_load)) {
+            return Err(invalid(
+                "shadow.max_load",
+                format!(
+                    "{} must be between 0 (never shadow) and 1 (a share of the wall time)",
+                    sh.max_load
+                ),
+            ));
+        }
+        for (field, v) in [
+            ("shadow.report_every_m", sh.report_every_m),
+            ("shadow.report_every_s", sh.report_every_s),
+            ("shadow.reference_max_age_s", sh.reference_max_age_s),
+            ("shadow.band_m", sh.band_m),
+            (
+                "shadow.event_traversability_mse",
+                sh.event_traversability_mse,
+            ),
+        ] {
+            if !positive(v) {
+                return Err(invalid(field, format!("{v} must be a number above 0")));
+            }
+        }
+        if (sh.band_m - sh.band_m.round()).abs() > 1e-9 {
+            return Err(invalid(
+                "shadow.band_m",
+                format!(
+                    "{} is not a whole number of the metrics' 1 m bands: use e.g. {}",
+                    sh.band_m,
+                    sh.band_m.round().max(1.0)
+                ),
+            ));
+        }
+        for (field, v) in [
+            ("shadow.min_reliability", sh.min_reliability),
+            ("shadow.event_hazard_share", sh.event_hazard_share),
+        ] {
+            if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+                return Err(invalid(field, format!("{v} must be between 0 and 1")));
+            }
+        }
+        if !(sh.clip_s.is_finite() && sh.clip_s >= 0.0) {
+            return Err(invalid(
+                "shadow.clip_s",
+                format!("{} must be a number of seconds, 0 or more", sh.clip_s),
+            ));
+        }
         if self.sensors.max_message_bytes == 0 {
             return Err(invalid(
                 "sensors.max_message_bytes",
@@ -403,6 +545,27 @@ slot_dir = "/tmp/models"
         let c = EdgeConfig::parse(deployed, Path::new("deploy/edge.toml")).unwrap();
         assert_eq!(c.vehicle.id, "veh-1");
         let m = EdgeConfig::parse(MINIMAL, Path::new("m.toml")).unwrap();
+        // The deployed file lists every field at its default.
+        assert_eq!(c.shadow, ShadowSection::default());
+        assert_eq!(c.shadow, m.shadow);
+        assert!(c.model.follow_assignments && m.model.follow_assignments);
+        let s = &m.shadow;
+        assert_eq!(
+            (s.max_load, s.report_every_m, s.report_every_s, s.band_m),
+            (0.5, 10.0, 10.0, 5.0)
+        );
+        assert_eq!(
+            (s.min_reliability, s.reference_max_age_s, s.clip_s),
+            (0.5, 0.5, 5.0)
+        );
+        assert_eq!(
+            (
+                s.event_hazard_share,
+                s.event_min_hazard_cells,
+                s.event_traversability_mse
+            ),
+            (0.5, 20, 0.05)
+        );
         assert_eq!(m.vehicle.group, "default");
         assert_eq!(m.zenoh.mode, ZenohMode::Peer);
         assert_eq!(m.sensors.source, SensorSource::Zenoh);
@@ -459,6 +622,29 @@ slot_dir = "/tmp/models"
             .unwrap_err()
             .to_string();
         assert!(e.contains("not a Zenoh endpoint"), "{e}");
+        for (bad, field) in [
+            ("max_load = 1.5", "shadow.max_load"),
+            ("report_every_s = 0", "shadow.report_every_s"),
+            ("band_m = 2.5", "shadow.band_m"),
+            ("min_reliability = -0.1", "shadow.min_reliability"),
+            ("clip_s = -1", "shadow.clip_s"),
+        ] {
+            let text = format!("{MINIMAL}[shadow]\n{bad}\n");
+            let e = EdgeConfig::parse(&text, Path::new("e.toml"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(field), "{bad}: {e}");
+        }
+        let off = MINIMAL.replace(
+            "slot_dir = \"/tmp/models\"",
+            "slot_dir = \"/tmp/models\"\nfollow_assignments = false",
+        );
+        assert!(
+            !EdgeConfig::parse(&off, Path::new("e.toml"))
+                .unwrap()
+                .model
+                .follow_assignments
+        );
         let e = EdgeConfig::load(Path::new("/nonexistent/edge.toml"))
             .unwrap_err()
             .to_string();

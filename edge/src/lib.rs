@@ -7,6 +7,8 @@ pub mod config;
 pub mod frames;
 pub mod keys;
 pub mod models;
+pub mod rollout;
+pub mod shadow;
 pub mod spool;
 pub mod transport;
 pub mod upload;

@@ -425,6 +425,10 @@ pub struct SlotState {
     pub active: SlotVersion,
     /// The slot it pointed to before, if any.
     pub previous: Option<SlotVersion>,
+    /// The candidate installed in the other slot for shadow mode (which then holds no
+    /// rollback target), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub candidate: Option<SlotVersion>,
 }
 
 /// Reads `slots/state.json`; `None` when there is none (nothing installed by a fetch yet).
@@ -604,6 +608,26 @@ impl ModelFetcher {
     pub async fn fetch_and_install<P: FnMut(&Progress) + Send>(
         &self,
         version: VersionId,
+        progress: P,
+    ) -> Result<Installed, ModelError> {
+        self.fetch_into(version, Role::Production, progress).await
+    }
+
+    /// Fetches `version` and installs it as the shadow candidate: into the slot `production`
+    /// does not point to (its rollback target, if any, is discarded), load-checked, with
+    /// `production` left as it was. A version already in that slot is not fetched again.
+    pub async fn install_candidate<P: FnMut(&Progress) + Send>(
+        &self,
+        version: VersionId,
+        progress: P,
+    ) -> Result<Installed, ModelError> {
+        self.fetch_into(version, Role::Candidate, progress).await
+    }
+
+    async fn fetch_into<P: FnMut(&Progress) + Send>(
+        &self,
+        version: VersionId,
+        role: Role,
         mut progress: P,
     ) -> Result<Installed, ModelError> {
         // The key's form is checked before anything touches the network, so a typo says so
@@ -622,9 +646,30 @@ impl ModelFetcher {
             files: manifest.files.len(),
             bytes: total,
         });
-        if let (Some(state), Some(active)) =
-            (read_state(&self.slot_dir)?, active_slot(&self.slot_dir))
-            && state.active.slot == active
+        if role == Role::Candidate {
+            let inactive = active_slot(&self.slot_dir).map_or(Slot::B, Slot::other);
+            if let Some(found) = find_version(&self.slot_dir, version)
+                && found.slot == inactive
+                && found.weights_sha256 == manifest.weights_sha256
+            {
+                return Ok(Installed {
+                    version,
+                    slot: inactive,
+                    dir: self.slot_dir.join(inactive.link_target()),
+                    weights_sha256: manifest.weights_sha256,
+                    previous: None,
+                    bytes_fetched: 0,
+                    bytes_resumed: 0,
+                    chunks: 0,
+                    already_installed: true,
+                });
+            }
+        }
+        if let (Role::Production, Some(state), Some(active)) = (
+            role,
+            read_state(&self.slot_dir)?,
+            active_slot(&self.slot_dir),
+        ) && state.active.slot == active
             && state.active.version == version
             && state.active.weights_sha256 == manifest.weights_sha256
         {
@@ -653,7 +698,7 @@ impl ModelFetcher {
             let manifest = manifest.clone();
             let (tx, rx) = std::sync::mpsc::channel();
             let result = tokio::task::spawn_blocking(move || {
-                install(&slot_dir, &staging, &manifest, &options, &mut |p| {
+                install(&slot_dir, &staging, &manifest, role, &options, &mut |p| {
                     let _ = tx.send(p.clone());
                 })
             })
@@ -762,6 +807,13 @@ impl ModelFetcher {
     }
 }
 
+/// What an install is for: production (switched to) or the shadow candidate (beside it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    Production,
+    Candidate,
+}
+
 #[derive(Default)]
 struct Counts {
     fetched: u64,
@@ -815,7 +867,7 @@ fn remove_dir_if_present(dir: &Path) -> Result<(), ModelError> {
 }
 
 /// Writes `bytes` to `path` durably: temporary file, fsync, rename, fsync of the directory.
-fn write_durably(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
+pub(crate) fn write_durably(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
     let dir = path.parent().unwrap_or(Path::new("."));
     let tmp = path.with_extension("tmp");
     let mut f = File::create(&tmp).map_err(io_err(&tmp))?;
@@ -827,12 +879,13 @@ fn write_durably(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
 }
 
 /// Moves the verified files from `staging` into the inactive slot, checks that the model loads
-/// there, then switches `production` to it and records the state. Synchronous (file work and
-/// the model load).
+/// there, then (for production) switches `production` to it, and records the state.
+/// Synchronous (file work and the model load).
 fn install(
     slot_dir: &Path,
     staging: &Path,
     manifest: &VersionManifest,
+    role: Role,
     options: &FetchOptions,
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<Installed, ModelError> {
@@ -862,7 +915,13 @@ fn install(
             }
         }
     }
-    let target = active.map_or(Slot::A, Slot::other);
+    // Without a production a candidate takes slot b, so a later production fetch (slot a)
+    // keeps it.
+    let target = match (active, role) {
+        (Some(a), _) => a.other(),
+        (None, Role::Production) => Slot::A,
+        (None, Role::Candidate) => Slot::B,
+    };
     let tmp = slots.join(format!(".tmp-{}", target.name()));
     remove_dir_if_present(&tmp)?;
     fs::create_dir(&tmp).map_err(io_err(&tmp))?;
@@ -895,6 +954,45 @@ fn install(
     fs::rename(&tmp, &dest).map_err(io_err(&dest))?;
     sync_dir(&slots)?;
     remove_dir_if_present(&old)?;
+    let installed = SlotVersion {
+        slot: target,
+        version,
+        weights_sha256: manifest.weights_sha256.clone(),
+    };
+    if role == Role::Candidate {
+        // Production stays; the state says the other slot now holds the candidate (and no
+        // rollback target). Without a production there is no state to record it in: the
+        // slot's own version and manifest files describe it.
+        let state = active.and_then(|slot| {
+            previous_state
+                .filter(|s| s.active.slot == slot)
+                .map(|s| s.active)
+                .or_else(|| slot_version_on_disk(&slots, slot))
+        });
+        if let Some(active) = state {
+            write_state(
+                slot_dir,
+                &SlotState {
+                    active,
+                    previous: None,
+                    candidate: Some(installed.clone()),
+                },
+            )?;
+        }
+        remove_dir_if_present(staging)?;
+        tracing::info!(%version, slot = target.name(), "models: installed the shadow candidate");
+        return Ok(Installed {
+            version,
+            slot: target,
+            dir: dest,
+            weights_sha256: manifest.weights_sha256.clone(),
+            previous: None,
+            bytes_fetched: 0,
+            bytes_resumed: 0,
+            chunks: 0,
+            already_installed: false,
+        });
+    }
     switch_production(slot_dir, target)?;
     let previous = active.and_then(|slot| {
         previous_state
@@ -902,19 +1000,14 @@ fn install(
             .map(|s| s.active)
             .or_else(|| slot_version_on_disk(&slots, slot))
     });
-    let state = SlotState {
-        active: SlotVersion {
-            slot: target,
-            version,
-            weights_sha256: manifest.weights_sha256.clone(),
+    write_state(
+        slot_dir,
+        &SlotState {
+            active: installed,
+            previous: previous.clone(),
+            candidate: None,
         },
-        previous: previous.clone(),
-    };
-    let json = serde_json::to_vec_pretty(&state).map_err(|e| ModelError::Io {
-        path: slots.join(STATE_FILE),
-        source: io::Error::other(e),
-    })?;
-    write_durably(&slots.join(STATE_FILE), &json)?;
+    )?;
     remove_dir_if_present(staging)?;
     tracing::info!(%version, slot = target.name(), "models: installed and switched production");
     Ok(Installed {
@@ -928,6 +1021,87 @@ fn install(
         chunks: 0,
         already_installed: false,
     })
+}
+
+/// Writes `slots/state.json` durably.
+fn write_state(slot_dir: &Path, state: &SlotState) -> Result<(), ModelError> {
+    let path = slot_dir.join(SLOTS_DIR).join(STATE_FILE);
+    let json = serde_json::to_vec_pretty(state).map_err(|e| ModelError::Io {
+        path: path.clone(),
+        source: io::Error::other(e),
+    })?;
+    write_durably(&path, &json)
+}
+
+/// The slot holding `version`, from the slots' own `version` and `manifest.json` files (the
+/// files are what the agent would load, whatever the state file says).
+pub fn find_version(slot_dir: &Path, version: VersionId) -> Option<SlotVersion> {
+    let slots = slot_dir.join(SLOTS_DIR);
+    [Slot::A, Slot::B]
+        .into_iter()
+        .filter_map(|s| slot_version_on_disk(&slots, s))
+        .find(|s| s.version == version)
+}
+
+/// Points `production` at the slot that already holds `version` (a rollback to the previous
+/// slot, or the promotion of the shadow candidate): no download, one `rename(2)` of the link,
+/// then the state records the slot `production` left as the rollback target. The caller loads
+/// the slot first (the agent does, and a slot only ever holds a verified model that passed a
+/// load check when it was installed). Returns the new state.
+pub fn switch_production_to(slot_dir: &Path, version: VersionId) -> Result<SlotState, ModelError> {
+    let Some(target) = find_version(slot_dir, version) else {
+        return Err(ModelError::Io {
+            path: slot_dir.join(SLOTS_DIR),
+            source: io::Error::new(
+                io::ErrorKind::NotFound,
+                format!("neither slot holds {version}: fetch it"),
+            ),
+        });
+    };
+    let slots = slot_dir.join(SLOTS_DIR);
+    let active = active_slot(slot_dir);
+    if active == Some(target.slot) {
+        let state = read_state(slot_dir)?.filter(|s| s.active == target);
+        return match state {
+            Some(s) => Ok(s),
+            None => {
+                let s = SlotState {
+                    previous: slot_version_on_disk(&slots, target.slot.other()),
+                    active: target,
+                    candidate: None,
+                };
+                write_state(slot_dir, &s)?;
+                Ok(s)
+            }
+        };
+    }
+    if let Ok(meta) = fs::symlink_metadata(slot_dir.join(PRODUCTION))
+        && !meta.file_type().is_symlink()
+    {
+        return Err(ModelError::Io {
+            path: slot_dir.join(PRODUCTION),
+            source: io::Error::other(
+                "is not a link to slots/a or slots/b (installed by hand?): fetch the version instead",
+            ),
+        });
+    }
+    let previous = active.and_then(|slot| {
+        read_state(slot_dir)
+            .ok()
+            .flatten()
+            .filter(|s| s.active.slot == slot)
+            .map(|s| s.active)
+            .or_else(|| slot_version_on_disk(&slots, slot))
+    });
+    switch_production(slot_dir, target.slot)?;
+    let state = SlotState {
+        active: target,
+        previous,
+        candidate: None,
+    };
+    write_state(slot_dir, &state)?;
+    tracing::info!(%version, slot = state.active.slot.name(), "models: production switched to a slot already installed");
+    Ok(state)
 }
 
 /// The version and weights hash a slot holds, from its `version` and `manifest.json` files
@@ -1088,6 +1262,7 @@ mod tests {
             device: "cpu".into(),
             trusted_key: None,
             trusted_key_file: None,
+            follow_assignments: true,
         };
         assert!(matches!(
             trusted_key(&section),

@@ -40,9 +40,14 @@ enum Command {
         /// X-Racer preset: `cpu` or `paper`.
         #[arg(long, default_value = "cpu")]
         xracer_preset: String,
-        /// The production model's artifact directory (default: `<model.slot_dir>/production`).
+        /// The production model's artifact directory (default: `<model.slot_dir>/production`);
+        /// pins production, so the hub's assignments are not followed.
         #[arg(long)]
         model: Option<PathBuf>,
+        /// A candidate model's artifact directory to run in shadow mode from the start (an
+        /// assignment from the hub replaces it).
+        #[arg(long)]
+        candidate: Option<PathBuf>,
         /// After a replay ends, keep serving the spool to the hub until every segment is
         /// acknowledged or this many seconds pass.
         #[arg(long, default_value_t = 0.0)]
@@ -90,13 +95,14 @@ fn main() -> Result<()> {
             drive_id,
             xracer_preset,
             model,
+            candidate,
             linger_s,
         } => run(
             config,
             replay.map(|p| (p, speed)),
             drive_id,
             &xracer_preset,
-            model,
+            (model, candidate),
             linger_s,
         ),
         Command::Upload { config, timeout_s } => upload(config, timeout_s),
@@ -216,17 +222,19 @@ fn run(
     replay: Option<(PathBuf, ReplaySpeed)>,
     drive_id: Option<String>,
     preset: &str,
-    model: Option<PathBuf>,
+    (model, candidate): (Option<PathBuf>, Option<PathBuf>),
     linger_s: f64,
 ) -> Result<()> {
     let config = EdgeConfig::load(&config_path)?;
     let linger = seconds("--linger-s", linger_s)?;
-    if let Some(m) = &model {
-        anyhow::ensure!(
-            m.is_dir(),
-            "--model {}: no such directory; give a model artifact written by rr-train",
-            m.display()
-        );
+    for (flag, dir) in [("--model", &model), ("--candidate", &candidate)] {
+        if let Some(m) = dir {
+            anyhow::ensure!(
+                m.is_dir(),
+                "{flag} {}: no such directory; give a model artifact written by rr-train",
+                m.display()
+            );
+        }
     }
     let input = match (replay, config.sensors.source) {
         (Some((path, speed)), _) => {
@@ -259,6 +267,7 @@ fn run(
         drive_id: drive,
         xracer: xracer_config,
         model_dir: model,
+        candidate_dir: candidate,
         linger,
     };
     let report = run_agent(config, input, options)?;
@@ -272,6 +281,7 @@ fn upload(config_path: PathBuf, timeout_s: f64) -> Result<()> {
         drive_id: "upload".into(),
         xracer: xracer::XRacerConfig::preset("cpu").context("X-Racer's cpu preset")?,
         model_dir: None,
+        candidate_dir: None,
         linger: seconds("--timeout-s", timeout_s)?.max(std::time::Duration::from_millis(1)),
     };
     let report = run_agent(config, Input::Idle, options)?;
@@ -371,6 +381,37 @@ fn print_report(report: &agent::RunReport) {
             );
         }
         None => println!("roadrunner: no production model"),
+    }
+    let sh = &report.shadow;
+    if report.candidate.is_some() || sh.frames_shadowed > 0 || sh.reports > 0 {
+        println!(
+            "shadow: candidate {}; {} frames, {} shadowed, {} skipped for a newer frame, {} skipped for the budget; {} reports, {} disagreement events; inference production {:.1} ms, candidate {:.1} ms",
+            report.candidate.as_deref().unwrap_or("none at the end"),
+            sh.frames_total,
+            sh.frames_shadowed,
+            sh.skipped_newer_frame,
+            sh.skipped_budget,
+            sh.reports,
+            sh.events,
+            sh.production_ms_mean,
+            sh.candidate_ms_mean
+        );
+    }
+    for sw in &report.switches {
+        println!(
+            "switch: {:?} {} -> {} after {} maps",
+            sw.role,
+            sw.from.as_deref().unwrap_or("none"),
+            sw.to.as_deref().unwrap_or("none"),
+            sw.after_maps
+        );
+    }
+    let a = &report.assignments;
+    if a.received > 0 {
+        println!(
+            "assignments: {} received, {} applied, {} refused, {} install failures",
+            a.received, a.applied, a.refused, a.install_failures
+        );
     }
     println!(
         "upload: {} chunks, {} bytes served, {} segments acknowledged, {} pending",
