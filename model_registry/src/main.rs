@@ -140,6 +140,19 @@ enum AliasCommand {
         #[arg(long)]
         force: bool,
     },
+    /// Remove GROUP/ALIAS (recorded in the audit log with its old target).
+    Remove {
+        /// The vehicle group.
+        group: String,
+        /// The alias.
+        alias: String,
+        /// Who removes it.
+        #[arg(long)]
+        actor: String,
+        /// Why.
+        #[arg(long)]
+        reason: String,
+    },
     /// List the aliases.
     List {
         /// One JSON array instead of lines.
@@ -266,6 +279,18 @@ fn run(cli: Cli) -> Result<()> {
                     registry.set_alias(&group, &alias, version, &actor, &reason, force)?;
                 let from = previous.map_or_else(|| "(unset)".to_string(), |p| p.to_string());
                 println!("{group}/{alias}: {from} -> {version}");
+                Ok(())
+            }
+            AliasCommand::Remove {
+                group,
+                alias,
+                actor,
+                reason,
+            } => {
+                match registry.remove_alias(&group, &alias, &actor, &reason)? {
+                    Some(previous) => println!("{group}/{alias}: {previous} -> (removed)"),
+                    None => println!("{group}/{alias}: not set; nothing removed"),
+                }
                 Ok(())
             }
             AliasCommand::List { json } => {

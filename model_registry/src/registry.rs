@@ -23,8 +23,9 @@ use sled::transaction::{
 use crate::blobs::{BlobStore, is_sha256_hex, sync_dir};
 use crate::error::RegistryError;
 use crate::manifest::{
-    ARTIFACT_FILES, ARTIFACT_MANIFEST_FILE, ArtifactFile, GATE_REPORT_FORMAT, GateReportManifest,
-    Lineage, VERSION_MANIFEST_FORMAT, VersionId, VersionManifest, WEIGHTS_FILE,
+    ARTIFACT_FILES, ARTIFACT_MANIFEST_FILE, ASSIGNMENT_FORMAT, ArtifactFile, GATE_REPORT_FORMAT,
+    GateReportManifest, Lineage, ModelAssignment, VERSION_MANIFEST_FORMAT, VersionId,
+    VersionManifest, WEIGHTS_FILE,
 };
 use crate::signing::{
     SignedDocument, SignedManifest, load_or_create_signing_key, public_key_hex, sign_document,
@@ -47,6 +48,10 @@ pub const ARTIFACT_FORMAT: &str = "rr-model/1";
 pub const REGISTRY_ACTOR: &str = "registry";
 /// The audit actor of gate reports.
 pub const GATE_ACTOR: &str = "gate";
+/// The alias of a rollout group's production model (what its vehicles publish).
+pub const PRODUCTION_ALIAS: &str = "production";
+/// The alias of a rollout group's candidate model (what its vehicles run in shadow mode).
+pub const CANDIDATE_ALIAS: &str = "candidate";
 
 /// Largest artifact `manifest.json` read (it is metadata; a bigger file is a mistake).
 const MAX_ARTIFACT_MANIFEST_BYTES: u64 = 64 << 20;
@@ -170,6 +175,8 @@ pub enum AuditAction {
     GateRejected,
     /// An alias was set or moved.
     AliasMoved,
+    /// An alias was removed (`from` is where it pointed, `to` is `None`).
+    AliasRemoved,
 }
 
 /// One entry of the append-only audit log.
@@ -941,6 +948,97 @@ impl Registry {
         Ok(previous)
     }
 
+    /// Removes `group`/`alias` and records who, when and why (an `alias_removed` audit entry
+    /// with `from` = the old target, in the same transaction); returns the old target. An alias
+    /// that is not set is left alone: `Ok(None)` and no audit entry, so a retried removal is
+    /// harmless.
+    pub fn remove_alias(
+        &self,
+        group: &str,
+        alias: &str,
+        actor: &str,
+        reason: &str,
+    ) -> Result<Option<VersionId>, RegistryError> {
+        check_name("group", group)?;
+        check_name("alias", alias)?;
+        check_non_empty("actor", actor)?;
+        check_non_empty("reason", reason)?;
+        let key = alias_key(group, alias);
+        let previous = (&self.meta, &self.aliases, &self.audit)
+            .transaction(|(meta, aliases, audit)| {
+                let Some(bytes) = aliases.get(key.as_bytes())? else {
+                    return Ok(None);
+                };
+                let previous = decode::<AliasTarget>(&format!("alias {key}"), &bytes)
+                    .or_else(abort)?
+                    .version;
+                tx_append_audit(
+                    meta,
+                    audit,
+                    AuditEntry {
+                        seq: 0,
+                        unix_ms: now_ms(),
+                        actor: actor.into(),
+                        action: AuditAction::AliasRemoved,
+                        version: Some(previous),
+                        group: Some(group.into()),
+                        alias: Some(alias.into()),
+                        from: Some(previous),
+                        to: None,
+                        reason: reason.into(),
+                        forced: false,
+                    },
+                )?;
+                aliases.remove(key.as_bytes())?;
+                Ok(Some(previous))
+            })
+            .map_err(|e| self.tx_err(e))?;
+        if let Some(p) = previous {
+            self.flush()?;
+            tracing::info!("alias {key}: {p} -> removed by {actor}: {reason}");
+        }
+        Ok(previous)
+    }
+
+    /// The sequence number of the latest audit entry that moved or removed one of `group`'s
+    /// aliases (0: none ever did). Reads the log backwards from its end.
+    pub fn group_audit_seq(&self, group: &str) -> Result<u64, RegistryError> {
+        check_name("group", group)?;
+        for item in self.audit.iter().rev() {
+            let (key, value) = item.map_err(|e| self.db_err(e))?;
+            let seq = decode_u64("audit key", &key)?;
+            let entry: AuditEntry = decode(&format!("audit {seq}"), &value)?;
+            if matches!(
+                entry.action,
+                AuditAction::AliasMoved | AuditAction::AliasRemoved
+            ) && entry.group.as_deref() == Some(group)
+            {
+                return Ok(seq);
+            }
+        }
+        Ok(0)
+    }
+
+    /// The signed [`ModelAssignment`] of rollout group `group` as the registry holds it now:
+    /// its `production` and `candidate` aliases and [`Self::group_audit_seq`], signed with the
+    /// registry's key (what the hub publishes on `hub/assignments/<group>`).
+    pub fn signed_assignment(
+        &self,
+        group: &str,
+    ) -> Result<(ModelAssignment, SignedDocument), RegistryError> {
+        let assignment = ModelAssignment {
+            format: ASSIGNMENT_FORMAT.into(),
+            group: group.to_string(),
+            production: self.alias(group, PRODUCTION_ALIAS)?,
+            candidate: self.alias(group, CANDIDATE_ALIAS)?,
+            audit_seq: self.group_audit_seq(group)?,
+            issued_unix_ms: now_ms(),
+            key_id: self.key_id.clone(),
+        };
+        let signed = sign_document(&self.key, &assignment)?;
+        Ok((assignment, signed))
+    }
+
     /// Where `group`/`alias` points, if it is set.
     pub fn alias(&self, group: &str, alias: &str) -> Result<Option<VersionId>, RegistryError> {
         check_name("group", group)?;
@@ -1433,6 +1531,92 @@ mod tests {
 
     fn actions(reg: &Registry) -> Vec<AuditAction> {
         reg.audit(0).unwrap().iter().map(|e| e.action).collect()
+    }
+
+    #[test]
+    fn remove_alias_records_who_why_and_from_and_survives_a_reopen() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("reg");
+        let reg = Registry::open(&dir, key(1)).unwrap();
+        let v1 = validated(&reg, tmp.path(), "a", b"weights-a");
+        let v2 = validated(&reg, tmp.path(), "b", b"weights-b");
+        assert_eq!(reg.group_audit_seq("canary").unwrap(), 0);
+        reg.set_alias("canary", "candidate", v1, "rollout", "start", false)
+            .unwrap();
+        reg.set_alias("default", "production", v2, "alice", "go", false)
+            .unwrap();
+        let moved_seq = reg.audit(0).unwrap().len() as u64 - 1;
+        assert_eq!(reg.group_audit_seq("canary").unwrap(), moved_seq);
+        assert_eq!(reg.group_audit_seq("default").unwrap(), moved_seq + 1);
+
+        let removed = reg
+            .remove_alias("canary", "candidate", "rollout", "shadow MSE 0.09 > 0.05")
+            .unwrap();
+        assert_eq!(removed, Some(v1));
+        assert_eq!(reg.alias("canary", "candidate").unwrap(), None);
+        let last = reg.audit(0).unwrap().pop().unwrap();
+        assert_eq!(last.action, AuditAction::AliasRemoved);
+        assert_eq!(
+            (last.from, last.to, last.version),
+            (Some(v1), None, Some(v1))
+        );
+        assert_eq!(last.actor, "rollout");
+        assert_eq!(last.reason, "shadow MSE 0.09 > 0.05");
+        assert_eq!(
+            (last.group.as_deref(), last.alias.as_deref()),
+            (Some("canary"), Some("candidate"))
+        );
+        assert_eq!(reg.group_audit_seq("canary").unwrap(), last.seq);
+        assert_eq!(reg.group_audit_seq("default").unwrap(), moved_seq + 1);
+        let log_len = reg.audit(0).unwrap().len();
+        // Removing it again changes nothing and writes no entry.
+        assert_eq!(
+            reg.remove_alias("canary", "candidate", "rollout", "again")
+                .unwrap(),
+            None
+        );
+        assert_eq!(reg.audit(0).unwrap().len(), log_len);
+        assert!(matches!(
+            reg.remove_alias("Canary", "candidate", "bob", "x"),
+            Err(RegistryError::InvalidName { .. })
+        ));
+        assert!(matches!(
+            reg.remove_alias("default", "production", "", "x"),
+            Err(RegistryError::EmptyField { what: "actor" })
+        ));
+        assert!(matches!(
+            reg.remove_alias("default", "production", "bob", " "),
+            Err(RegistryError::EmptyField { what: "reason" })
+        ));
+        assert_eq!(reg.alias("default", "production").unwrap(), Some(v2));
+
+        // The group's signed assignment reflects its aliases and the removal's sequence number.
+        let (a, doc) = reg.signed_assignment("canary").unwrap();
+        assert_eq!(
+            (a.production, a.candidate, a.audit_seq),
+            (None, None, last.seq)
+        );
+        let checked = crate::signing::verify_assignment(&doc, reg.key_id()).unwrap();
+        assert_eq!(checked, a);
+        let (d, _) = reg.signed_assignment("default").unwrap();
+        assert_eq!((d.production, d.candidate), (Some(v2), None));
+
+        let log = reg.audit(0).unwrap();
+        drop(reg);
+        let reg = Registry::open(&dir, key(1)).unwrap();
+        assert_eq!(reg.audit(0).unwrap(), log);
+        assert_eq!(reg.alias("canary", "candidate").unwrap(), None);
+        let report = reg.verify().unwrap();
+        assert!(report.is_ok(), "{:?}", report.problems);
+        assert_eq!(report.aliases, 1);
+        // An entry written before `alias_removed` existed still reads.
+        let old = r#"{"seq":1,"unix_ms":5,"actor":"a","action":"alias_moved","version":1,"group":"g","alias":"production","from":null,"to":1,"reason":"r"}"#;
+        let entry: AuditEntry = serde_json::from_str(old).unwrap();
+        assert_eq!(entry.action, AuditAction::AliasMoved);
+        assert_eq!(
+            serde_json::to_value(AuditAction::AliasRemoved).unwrap(),
+            "alias_removed"
+        );
     }
 
     #[test]
