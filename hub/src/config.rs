@@ -11,6 +11,7 @@ use crate::flywheel::TrainingConfig;
 use crate::gate::GateConfig;
 use crate::ingest::{IngestConfig, IngestError};
 use crate::labels::LabelConfig;
+use crate::rollout::RolloutConfig;
 
 /// The default listening endpoint: localhost only, so a hub started without flags exposes
 /// nothing; a deployment names its interfaces.
@@ -43,6 +44,9 @@ pub struct HubConfig {
     /// The model registry.
     #[serde(default)]
     pub registry: RegistrySection,
+    /// The rollout of validated versions to the vehicle groups.
+    #[serde(default)]
+    pub rollout: RolloutConfig,
     /// Whether the flywheel (labels, training, gate) runs beside the ingest.
     #[serde(default = "default_true")]
     pub flywheel: bool,
@@ -132,6 +136,7 @@ impl HubConfig {
             executor: ExecutorSection::default(),
             gate: GateConfig::default(),
             registry: RegistrySection::default(),
+            rollout: RolloutConfig::default(),
             flywheel: true,
         }
     }
@@ -203,6 +208,18 @@ impl HubConfig {
                 t.group
             )));
         }
+        self.rollout.validate().map_err(IngestError::Config)?;
+        if t.group != self.rollout.last_stage() {
+            return Err(IngestError::Config(format!(
+                "training.group `{}` must be the last rollout stage (the fleet-wide group whose \
+                 production the gate compares against): set training.group = \"{}\" or make \
+                 `{}` the last of rollout.stages ({:?})",
+                t.group,
+                self.rollout.last_stage(),
+                t.group,
+                self.rollout.stages
+            )));
+        }
         Ok(())
     }
 
@@ -257,5 +274,33 @@ mod tests {
         let c = HubConfig::load(&p).unwrap();
         assert_eq!(c.data_dir, dir.path().join("d"));
         assert!(c.validate().unwrap_err().to_string().contains("steps"));
+        std::fs::write(
+            &p,
+            "data_dir = \"d\"\n[rollout]\nstages = [\"canary\", \"fleet\"]\n",
+        )
+        .unwrap();
+        let e = HubConfig::load(&p)
+            .unwrap()
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("training.group `default`") && e.contains("training.group = \"fleet\""),
+            "{e}"
+        );
+        std::fs::write(&p, "data_dir = \"d\"\n[rollout]\nmin_distance_m = -1.0\n").unwrap();
+        let e = HubConfig::load(&p)
+            .unwrap()
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("rollout.min_distance_m"), "{e}");
+        std::fs::write(&p, "data_dir = \"d\"\n[rollout]\nstages = []\n").unwrap();
+        let e = HubConfig::load(&p)
+            .unwrap()
+            .validate()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("rollout.stages is empty"), "{e}");
     }
 }

@@ -15,7 +15,10 @@
 //! 3. The job succeeds: the artifact is registered (content-addressed, signed), then gated
 //!    against X-Racer and the group's production model on the snapshot's test split; the report
 //!    is stored with the version and makes it `validated` or `rejected`. A validated version
-//!    becomes the group's `candidate` (the rollout of issue 9 takes it from there). A crash after
+//!    goes to the rollout controller ([`crate::rollout`]), which starts it at the first stage
+//!    (`rollout.auto_start`; its own step also starts a validated version it missed, so a crash
+//!    here loses nothing). The group compared against (`training.group`) is the last stage, the
+//!    fleet-wide model, which is also every new version's lineage parent. A crash after
 //!    the job finished leaves a `training` (or `registered`) version with a succeeded job:
 //!    reconcile registers (or gates) it.
 //! 4. The job fails for good (crash, NaN, exhausted retries): the version is `failed` with the
@@ -62,7 +65,7 @@ pub struct TrainReply {
 /// [`crate::scheduler::JobRecord`], newest last), for operators while the hub runs.
 pub const JOBS_KEY: &str = "hub/ops/jobs";
 
-/// The actor the flywheel's alias moves are recorded under.
+/// The actor the flywheel's registry changes are recorded under.
 pub const FLYWHEEL_ACTOR: &str = "rr-hub";
 
 /// Settings of the training jobs the flywheel queues (`[training]` in `hub.toml`).
@@ -95,7 +98,8 @@ pub struct TrainingConfig {
     pub max_concurrent: usize,
     /// Wait before the first retry, seconds (doubled per further failure).
     pub retry_backoff_s: f64,
-    /// The model group whose aliases the gate compares against and moves.
+    /// The fleet-wide model group (the last rollout stage): its `production` is the gate's
+    /// baseline and the lineage parent of each new version.
     pub group: String,
 }
 
@@ -207,6 +211,7 @@ pub struct Flywheel {
     gate: Gate,
     training: TrainingConfig,
     exports: PathBuf,
+    rollout: Option<Arc<crate::rollout::RolloutController>>,
 }
 
 impl Flywheel {
@@ -229,7 +234,15 @@ impl Flywheel {
             gate,
             training,
             exports,
+            rollout: None,
         }
+    }
+
+    /// Hands each validated version to `rollout` (without it, a validated version is only
+    /// logged).
+    pub fn with_rollout(mut self, rollout: Arc<crate::rollout::RolloutController>) -> Self {
+        self.rollout = Some(rollout);
+        self
     }
 
     /// The job queue.
@@ -514,15 +527,18 @@ impl Flywheel {
         self.registry
             .attach_gate_report(version, json, validated, &reason)?;
         if validated {
-            self.registry.set_alias(
-                &self.training.group,
-                "candidate",
-                version,
-                FLYWHEEL_ACTOR,
-                &format!("passed the gate: {reason}"),
-                false,
-            )?;
-            tracing::info!(%version, "flywheel: {version} VALIDATED and is the `{}` candidate: {reason}", self.training.group);
+            tracing::info!(%version, "flywheel: {version} VALIDATED: {reason}");
+            if let Some(r) = &self.rollout {
+                // A failure here is retried by the controller's own step (it starts a
+                // validated version that no alias ever pointed at).
+                match r.on_validated(version) {
+                    Ok(Some(m)) => tracing::info!(%version, "flywheel: {m}"),
+                    Ok(None) => {}
+                    Err(e) => {
+                        tracing::warn!(%version, "flywheel: handing {version} to the rollout: {e}; the rollout controller retries")
+                    }
+                }
+            }
         } else {
             tracing::warn!(%version, "flywheel: {version} REJECTED: {reason}");
         }
@@ -646,6 +662,17 @@ impl Flywheel {
         store: Arc<crate::store::Store>,
         catalogue: Arc<Catalogue>,
     ) -> Result<Self, OpenError> {
+        Self::open_with_registry(config, store, catalogue, Arc::new(open_registry(config)?))
+    }
+
+    /// [`Self::open`] over a registry already open (the hub shares it with the rollout
+    /// controller and the operator queries).
+    pub fn open_with_registry(
+        config: &crate::config::HubConfig,
+        store: Arc<crate::store::Store>,
+        catalogue: Arc<Catalogue>,
+        registry: Arc<Registry>,
+    ) -> Result<Self, OpenError> {
         let data = &config.data_dir;
         let labeller = Labeller::new(
             store,
@@ -666,32 +693,37 @@ impl Flywheel {
                 ..crate::scheduler::SchedulerConfig::default()
             },
         )?;
-        let dir = config.registry_dir();
-        let reg_err = |source| OpenError::Registry {
-            dir: dir.clone(),
-            source,
-        };
-        let registry = match &config.registry.key_file {
-            Some(k) => {
-                let key = model_registry::signing::load_or_create_signing_key(k)
-                    .map_err(|e| reg_err(e.into()))?;
-                Registry::open(&dir, key)
-            }
-            None => Registry::open_with_key_file(&dir),
-        }
-        .map_err(reg_err)?;
         let gate = Gate::new(config.gate.clone())?;
         let flywheel = Self::new(
             catalogue,
             labeller,
             scheduler,
-            Arc::new(registry),
+            registry,
             gate,
             config.training.clone(),
             data.join("exports"),
         );
         Ok(flywheel)
     }
+}
+
+/// The hub's model registry at `<data>/registry`, signing with `[registry] key_file` or the
+/// registry's own key file.
+pub fn open_registry(config: &crate::config::HubConfig) -> Result<Registry, OpenError> {
+    let dir = config.registry_dir();
+    let reg_err = |source| OpenError::Registry {
+        dir: dir.clone(),
+        source,
+    };
+    match &config.registry.key_file {
+        Some(k) => {
+            let key = model_registry::signing::load_or_create_signing_key(k)
+                .map_err(|e| reg_err(e.into()))?;
+            Registry::open(&dir, key)
+        }
+        None => Registry::open_with_key_file(&dir),
+    }
+    .map_err(reg_err)
 }
 
 /// This hub's code version (crate version and, when built in a checkout, the git commit).

@@ -5,7 +5,9 @@
 //! - [`store`]: the content-addressed segment store, staging and quarantine;
 //! - [`ingest`]: the Zenoh puller, one task per online vehicle;
 //! - [`manifest`]: checks of a vehicle's segment manifest;
-//! - [`config`]: the hub's settings, shared by its services.
+//! - [`config`]: the hub's settings, shared by its services;
+//! - [`rollout`]: the rollout controller (assignments, shadow evidence, promotion, rollback);
+//! - [`ops`]: the operator queries `rr-fleet` asks (`hub/ops/...`).
 
 pub mod catalogue;
 pub mod config;
@@ -17,6 +19,8 @@ pub mod gate;
 pub mod ingest;
 pub mod labels;
 pub mod manifest;
+pub mod ops;
+pub mod rollout;
 pub mod scheduler;
 pub mod store;
 

@@ -12,6 +12,7 @@ use hub::catalogue::{CATALOGUE_DIR, Catalogue};
 use hub::config::{DEFAULT_LISTEN, HubConfig};
 use hub::flywheel::Flywheel;
 use hub::ingest::{Ingest, IngestConfig};
+use hub::rollout::RolloutController;
 use hub::store::{SegmentListing, Store};
 
 #[derive(Parser)]
@@ -56,7 +57,8 @@ enum Command {
         /// A full Zenoh JSON5 configuration (TLS, authentication) replacing --listen/--connect.
         #[arg(long)]
         zenoh_config: Option<PathBuf>,
-        /// Only the ingest: no labels, training or gate.
+        /// No flywheel: no labels, training or gate (the ingest, the rollout controller, model
+        /// distribution and the operator queries still run).
         #[arg(long)]
         no_flywheel: bool,
     },
@@ -216,14 +218,32 @@ fn serve(config: HubConfig) -> Result<()> {
     let catalogue = Arc::new(
         Catalogue::open(config.data_dir.join(CATALOGUE_DIR)).context("open the catalogue")?,
     );
+    let registry = Arc::new(hub::flywheel::open_registry(&config).context("rr-hub serve")?);
+    let rollout = Arc::new(
+        RolloutController::open(registry.clone(), catalogue.db(), config.rollout.clone())
+            .context("rr-hub serve: the rollout controller")?,
+    );
     let flywheel = if config.flywheel {
-        let f =
-            Flywheel::open(&config, store.clone(), catalogue.clone()).context("rr-hub serve")?;
+        let f = Flywheel::open_with_registry(
+            &config,
+            store.clone(),
+            catalogue.clone(),
+            registry.clone(),
+        )
+        .context("rr-hub serve")?
+        .with_rollout(rollout.clone());
         tracing::info!(executor = f.scheduler().executor_name(), "flywheel ready");
         Some(Arc::new(f))
     } else {
         None
     };
+    let ops = Arc::new(hub::ops::Ops {
+        registry: registry.clone(),
+        catalogue: catalogue.clone(),
+        rollout: rollout.clone(),
+        flywheel: flywheel.clone(),
+        data_dir: config.data_dir.clone(),
+    });
     let stop = Arc::new(AtomicBool::new(false));
     let flywheel_thread = flywheel.clone().map(|f| {
         let stop = stop.clone();
@@ -256,14 +276,14 @@ fn serve(config: HubConfig) -> Result<()> {
             zid = %session.zid(),
             "rr-hub serving"
         );
-        let _queryables = match &flywheel {
-            Some(f) => Some((
-                serve_train_requests(&session, f.clone()).await?,
-                serve_job_list(&session, f.clone()).await?,
-                hub::distribution::serve_models(&session, f.shared_registry()).await?,
-            )),
-            None => None,
-        };
+        let _ops = hub::ops::serve(&session, ops).await?;
+        let _models = hub::distribution::serve_models(&session, registry.clone()).await?;
+        let (rollout_stop_tx, rollout_stop) = tokio::sync::watch::channel(false);
+        let rollout_task = tokio::spawn(hub::rollout::run(
+            session.clone(),
+            rollout.clone(),
+            rollout_stop,
+        ));
         let ingest = Ingest::new(session.clone(), store, config.ingest.clone())?
             .with_catalogue(catalogue.clone());
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
@@ -273,6 +293,13 @@ fn serve(config: HubConfig) -> Result<()> {
             let _ = stop_tx.send(true);
         });
         let stats = ingest.run(stop_rx).await?;
+        let _ = rollout_stop_tx.send(true);
+        match tokio::time::timeout(Duration::from_secs(5), rollout_task).await {
+            Ok(Ok(Err(e))) => tracing::error!("the rollout controller stopped: {e}"),
+            Ok(Err(e)) => tracing::error!("the rollout controller failed: {e}"),
+            Err(_) => tracing::warn!("the rollout controller did not stop within 5 s"),
+            Ok(Ok(Ok(()))) => {}
+        }
         if let Err(e) = session.close().await {
             tracing::warn!("closing the Zenoh session: {e}");
         }
@@ -374,108 +401,11 @@ fn run_flywheel(f: &Flywheel, stop: &AtomicBool) {
     }
 }
 
-/// Declares a queryable on `key` whose answer `answer(flywheel, payload)` computes on a
-/// blocking thread: `Ok` bytes become the reply, `Err` text an error reply.
-async fn serve_operator_query(
-    session: &zenoh::Session,
-    key: &'static str,
-    flywheel: Arc<Flywheel>,
-    answer: fn(&Flywheel, &[u8]) -> Result<Vec<u8>, String>,
-) -> Result<zenoh::query::Queryable<()>> {
-    session
-        .declare_queryable(key)
-        .callback(move |query| {
-            let flywheel = flywheel.clone();
-            let payload = query
-                .payload()
-                .map(|p| p.to_bytes().to_vec())
-                .unwrap_or_default();
-            tokio::task::spawn(async move {
-                let result = tokio::task::spawn_blocking(move || answer(&flywheel, &payload))
-                    .await
-                    .unwrap_or_else(|e| Err(format!("the request failed: {e}")));
-                let reply_key = query.key_expr().clone();
-                let sent = match result {
-                    Ok(bytes) => query.reply(reply_key, bytes).await,
-                    Err(msg) => query.reply_err(msg).await,
-                };
-                if let Err(e) = sent {
-                    tracing::warn!("cannot answer a query on {key}: {e}");
-                }
-            });
-        })
-        .await
-        .map_err(|e| anyhow::anyhow!("declare the queryable {key}: {e}"))
-}
-
-/// Serves [`hub::flywheel::TRAIN_KEY`]: an operator's request to train now.
-async fn serve_train_requests(
-    session: &zenoh::Session,
-    flywheel: Arc<Flywheel>,
-) -> Result<zenoh::query::Queryable<()>> {
-    serve_operator_query(session, hub::flywheel::TRAIN_KEY, flywheel, |f, payload| {
-        let req: hub::flywheel::TrainRequest = serde_json::from_slice(payload)
-            .map_err(|e| format!("the request is not a TrainRequest in JSON: {e}"))?;
-        let reply = f.operator_train(&req)?;
-        tracing::info!(actor = %req.actor, reason = %req.reason, job = %reply.job, version = %reply.version, "operator asked to train");
-        serde_json::to_vec(&reply).map_err(|e| e.to_string())
-    })
-    .await
-}
-
-/// Serves [`hub::flywheel::JOBS_KEY`]: the job records as JSON.
-async fn serve_job_list(
-    session: &zenoh::Session,
-    flywheel: Arc<Flywheel>,
-) -> Result<zenoh::query::Queryable<()>> {
-    serve_operator_query(session, hub::flywheel::JOBS_KEY, flywheel, |f, _| {
-        let jobs = f.scheduler().list().map_err(|e| e.to_string())?;
-        serde_json::to_vec(&jobs).map_err(|e| e.to_string())
-    })
-    .await
-}
-
 /// One query to a running hub at `connect`: the reply's bytes, or the hub's error message.
 fn ask_hub(connect: &str, key: &str, payload: Option<Vec<u8>>) -> Result<Vec<u8>> {
-    let section = edge::config::ZenohSection {
-        mode: edge::config::ZenohMode::Client,
-        connect: vec![connect.to_string()],
-        listen: Vec::new(),
-        multicast_scouting: false,
-        config_file: None,
-    };
-    let zconfig = edge::transport::zenoh_config(&section).context("--connect")?;
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .context("start the async runtime")?;
-    runtime.block_on(async {
-        let session = zenoh::open(zconfig)
-            .await
-            .map_err(|e| anyhow::anyhow!("cannot reach the hub at {connect}: {e}"))?;
-        let mut get = session.get(key).timeout(Duration::from_secs(30));
-        if let Some(p) = payload {
-            get = get.payload(p);
-        }
-        let replies = get
-            .await
-            .map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;
-        let reply = replies.recv_async().await.map_err(|_| {
-            anyhow::anyhow!(
-                "no hub answered {key} at {connect} within 30 s; is `rr-hub serve` running with its flywheel?"
-            )
-        })?;
-        let out = match reply.result() {
-            Ok(sample) => Ok(sample.payload().to_bytes().to_vec()),
-            Err(e) => Err(anyhow::anyhow!(
-                "the hub refused: {}",
-                String::from_utf8_lossy(&e.payload().to_bytes())
-            )),
-        };
-        let _ = session.close().await;
-        out
-    })
+    let config = hub::ops::client_config(&[connect.to_string()], None).context("--connect")?;
+    hub::ops::ask_blocking(config, key, payload, Duration::from_secs(30))
+        .with_context(|| format!("asking the hub at {connect}"))
 }
 
 fn jobs(connect: &str, json: bool) -> Result<()> {
