@@ -1686,3 +1686,452 @@ pub async fn run(
         }
     }
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use rr_proto::roadrunner::v1::HazardBandAgreement;
+    use sha2::{Digest, Sha256};
+
+    use super::*;
+
+    /// A registered (and, when `validated`, validated) version with tiny fake weights: the
+    /// registry checks only the hashes and the manifest's format here.
+    fn version(reg: &Registry, root: &std::path::Path, n: u8, validated: bool) -> VersionId {
+        let dir = root.join(format!("a{n}"));
+        std::fs::create_dir_all(&dir).unwrap();
+        let weights = vec![n; 64];
+        std::fs::write(dir.join("weights.safetensors"), &weights).unwrap();
+        let sha = model_registry::signing::hex(&Sha256::digest(&weights));
+        let manifest = serde_json::json!({"format": "rr-model/1", "weights_sha256": sha});
+        std::fs::write(dir.join("manifest.json"), manifest.to_string()).unwrap();
+        let v = reg
+            .begin(model_registry::Lineage {
+                dataset_snapshot: "s".into(),
+                parent: None,
+                training_config: serde_json::Value::Null,
+                code_version: "test".into(),
+            })
+            .unwrap();
+        reg.register(v, &dir).unwrap();
+        if validated {
+            reg.attach_gate_report(v, serde_json::json!({}), true, "ok")
+                .unwrap();
+        }
+        v
+    }
+
+    struct Rig {
+        _tmp: tempfile::TempDir,
+        db: sled::Db,
+        registry: Arc<Registry>,
+        root: std::path::PathBuf,
+    }
+
+    fn rig() -> Rig {
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path().to_path_buf();
+        let registry = Arc::new(Registry::open_with_key_file(&root.join("reg")).unwrap());
+        let db = sled::open(root.join("db")).unwrap();
+        Rig {
+            _tmp: tmp,
+            db,
+            registry,
+            root,
+        }
+    }
+
+    fn config() -> RolloutConfig {
+        RolloutConfig {
+            min_distance_m: 100.0,
+            watch_distance_m: 100.0,
+            ..RolloutConfig::default()
+        }
+    }
+
+    fn agreement(v: VersionId, mse: f64, f1: f64) -> ModelAgreement {
+        ModelAgreement {
+            model_version: v.to_string(),
+            traversability_mse: mse,
+            elevation_mae_m: 0.1,
+            reliable_cells: 500,
+            hazard_bands: vec![HazardBandAgreement {
+                min_distance_m: 0.0,
+                max_distance_m: 10.0,
+                precision: f1,
+                recall: f1,
+                f1,
+                cells: 50,
+            }],
+            latency_ms_mean: 20.0,
+        }
+    }
+
+    fn report(
+        vehicle: &str,
+        end_s: u64,
+        d: f64,
+        cand: Option<ModelAgreement>,
+        prod: Option<ModelAgreement>,
+    ) -> ShadowReport {
+        ShadowReport {
+            vehicle_id: vehicle.into(),
+            window_start: Some(rr_proto::timestamp_from_nanos((end_s - 1) * 1_000_000_000)),
+            window_end: Some(rr_proto::timestamp_from_nanos(end_s * 1_000_000_000)),
+            distance_m: d,
+            candidate: cand,
+            production: prod,
+            ..ShadowReport::default()
+        }
+    }
+
+    fn status(group: &str) -> VehicleStatus {
+        VehicleStatus {
+            group: group.into(),
+            ..VehicleStatus::default()
+        }
+    }
+
+    #[test]
+    fn the_gate_compares_with_production_or_the_absolute_limit() {
+        let c = config();
+        let mut e = Evidence::new("canary", Phase::Shadow, VersionId(2), 7);
+        e.production_version = Some(VersionId(1));
+        e.candidate
+            .add(&agreement(VersionId(2), 0.0210, 0.80), 60.0);
+        e.production
+            .add(&agreement(VersionId(1), 0.0200, 0.81), 60.0);
+        // 60 m < 100 m: no verdict yet.
+        assert_eq!(shadow_gate(&e, &c), None);
+        e.candidate
+            .add(&agreement(VersionId(2), 0.0210, 0.80), 40.0);
+        e.production
+            .add(&agreement(VersionId(1), 0.0200, 0.81), 40.0);
+        // 0.021 <= 0.020 x 1.05 = 0.021 and F1 0.80 >= 0.81 - 0.02: passes.
+        let v = shadow_gate(&e, &c).unwrap();
+        assert!(v.passed, "{}", v.reason);
+        assert!(
+            v.reason.contains("0.02100") && v.reason.contains("0.02000"),
+            "{}",
+            v.reason
+        );
+        // F1 0.78 < 0.81 - 0.02 fails even with the MSE inside.
+        let mut f = Evidence::new("canary", Phase::Shadow, VersionId(2), 7);
+        f.candidate
+            .add(&agreement(VersionId(2), 0.0190, 0.78), 100.0);
+        f.production
+            .add(&agreement(VersionId(1), 0.0200, 0.81), 100.0);
+        let v = shadow_gate(&f, &c).unwrap();
+        assert!(
+            !v.passed && v.reason.contains("hazard F1 0-10 m 0.780"),
+            "{}",
+            v.reason
+        );
+        // MSE 0.0211 > 0.021 fails.
+        let mut g = Evidence::new("canary", Phase::Shadow, VersionId(2), 7);
+        g.candidate
+            .add(&agreement(VersionId(2), 0.0211, 0.9), 100.0);
+        g.production
+            .add(&agreement(VersionId(1), 0.0200, 0.8), 100.0);
+        assert!(!shadow_gate(&g, &c).unwrap().passed);
+        // No production measured: the absolute limit (0.05).
+        let mut h = Evidence::new("canary", Phase::Shadow, VersionId(2), 7);
+        h.candidate.add(&agreement(VersionId(2), 0.049, 0.5), 100.0);
+        assert!(shadow_gate(&h, &c).unwrap().passed);
+        h.candidate
+            .add(&agreement(VersionId(2), 0.0611, 0.5), 100.0);
+        // (0.049 + 0.0611) / 2 = 0.05505 > 0.05.
+        let v = shadow_gate(&h, &c).unwrap();
+        assert!(!v.passed && v.reason.contains("0.05505"), "{}", v.reason);
+    }
+
+    #[test]
+    fn the_regression_watch_is_relative_to_its_baseline() {
+        let c = config();
+        let b = Baseline {
+            mse: 0.02,
+            source: "x".into(),
+            absolute: false,
+        };
+        // Limit 0.02 x 1.2 = 0.024.
+        assert_eq!(regression(VersionId(2), 0.0239, 100.0, &b, &c), None);
+        let why = regression(VersionId(2), 0.030, 120.0, &b, &c).unwrap();
+        assert!(
+            why.contains("0.03000") && why.contains("+50%") && why.contains("0.02400"),
+            "{why}"
+        );
+        let abs = Baseline {
+            mse: 0.05,
+            source: "limit".into(),
+            absolute: true,
+        };
+        assert_eq!(regression(VersionId(2), 0.05, 100.0, &abs, &c), None);
+        assert!(regression(VersionId(2), 0.0501, 100.0, &abs, &c).is_some());
+    }
+
+    #[test]
+    fn evidence_is_distance_weighted_and_foreign_or_stale_reports_are_ignored() {
+        let r = rig();
+        let v1 = version(&r.registry, &r.root, 1, true);
+        let v2 = version(&r.registry, &r.root, 2, true);
+        let c = RolloutController::open(r.registry.clone(), &r.db, config()).unwrap();
+        r.registry
+            .set_alias("canary", "production", v1, "t", "t", false)
+            .unwrap();
+        c.start(v2, "canary", "alice", "try it").unwrap();
+        let cand_seq = r.registry.group_audit_seq("canary").unwrap();
+        c.observe_status("a", status("canary"));
+        c.observe_status("b", status("default"));
+
+        // 30 m at 0.01 and 10 m at 0.05: weighted 0.02 (the plain mean would be 0.03).
+        let o = c
+            .take_report(
+                "a",
+                &report(
+                    "a",
+                    1,
+                    30.0,
+                    Some(agreement(v2, 0.01, 0.9)),
+                    Some(agreement(v1, 0.02, 0.9)),
+                ),
+            )
+            .unwrap();
+        assert!(o.shadow.is_ok() && o.production.is_ok(), "{o:?}");
+        c.take_report(
+            "a",
+            &report(
+                "a",
+                2,
+                10.0,
+                Some(agreement(v2, 0.05, 0.5)),
+                Some(agreement(v1, 0.02, 0.9)),
+            ),
+        )
+        .unwrap();
+        // Ignored: a vehicle of another group, a stale candidate, a replayed window, another
+        // vehicle's id, a vehicle never heard from, a bad distance, an unmeasured candidate.
+        let foreign = c
+            .take_report(
+                "b",
+                &report("b", 3, 500.0, Some(agreement(v2, 0.9, 0.0)), None),
+            )
+            .unwrap();
+        assert!(
+            foreign.shadow.unwrap_err().contains("no candidate"),
+            "default has none"
+        );
+        let stale = c
+            .take_report(
+                "a",
+                &report("a", 4, 500.0, Some(agreement(v1, 0.9, 0.0)), None),
+            )
+            .unwrap();
+        assert!(stale.shadow.unwrap_err().contains("stale candidate v1"));
+        let replay = c
+            .take_report(
+                "a",
+                &report("a", 2, 500.0, Some(agreement(v2, 0.9, 0.0)), None),
+            )
+            .unwrap();
+        assert!(replay.shadow.unwrap_err().contains("not after"));
+        let spoof = c
+            .take_report(
+                "a",
+                &report("b", 9, 50.0, Some(agreement(v2, 0.9, 0.0)), None),
+            )
+            .unwrap();
+        assert!(spoof.shadow.is_err());
+        assert!(
+            c.take_report(
+                "z",
+                &report("z", 9, 50.0, Some(agreement(v2, 0.9, 0.0)), None)
+            )
+            .unwrap()
+            .shadow
+            .is_err()
+        );
+        for d in [f64::NAN, -1.0, 0.0, 5000.0] {
+            assert!(
+                c.take_report(
+                    "a",
+                    &report("a", 20, d, Some(agreement(v2, 0.9, 0.0)), None)
+                )
+                .unwrap()
+                .shadow
+                .is_err()
+            );
+        }
+        let mut unmeasured = agreement(v2, 0.9, 0.0);
+        unmeasured.reliable_cells = 0;
+        assert!(
+            c.take_report("a", &report("a", 21, 50.0, Some(unmeasured), None))
+                .unwrap()
+                .shadow
+                .is_err()
+        );
+
+        let e = c.evidence_of("canary", Phase::Shadow, v2).unwrap();
+        assert_eq!(e.len(), 1);
+        let e = &e[0];
+        assert_eq!((e.since_seq, e.reports), (cand_seq, 2));
+        assert!((e.candidate.distance_m - 40.0).abs() < 1e-9);
+        assert!((e.candidate.mse().unwrap() - 0.02).abs() < 1e-12);
+        assert!((e.production.mse().unwrap() - 0.02).abs() < 1e-12);
+        let f1 = e.candidate.bands.values().next().unwrap().f1().unwrap();
+        assert!((f1 - 0.8).abs() < 1e-12, "{f1}");
+        assert_eq!(e.production_version, Some(v1));
+        // The watch record of canary's production took the same two reports.
+        let w = c.evidence_of("canary", Phase::Production, v1).unwrap();
+        assert_eq!(w[0].reports, 2);
+        assert!((w[0].production.distance_m - 40.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn stage_state_follows_aliases_audit_and_evidence_and_survives_a_reopen() {
+        let r = rig();
+        let v1 = version(&r.registry, &r.root, 1, true);
+        let cfg = config();
+        let c = RolloutController::open(r.registry.clone(), &r.db, cfg.clone()).unwrap();
+        // auto_start: the newest validated version, never aliased, starts at canary.
+        let a = c.step().unwrap();
+        assert_eq!(a.moves.len(), 1, "{a:?}");
+        assert_eq!(r.registry.alias("canary", "candidate").unwrap(), Some(v1));
+        assert!(c.step().unwrap().moves.is_empty(), "nothing twice");
+        let s = c.stages().unwrap();
+        assert_eq!(
+            (s[0].phase.as_str(), s[1].phase.as_str()),
+            ("shadow", "idle")
+        );
+        c.observe_status("a", status("canary"));
+        c.take_report(
+            "a",
+            &report("a", 1, 60.0, Some(agreement(v1, 0.01, 0.9)), None),
+        )
+        .unwrap();
+        drop(c);
+        // Reopened: the evidence is kept; 60 m + 50 m passes the 100 m.
+        let c = RolloutController::open(r.registry.clone(), &r.db, cfg).unwrap();
+        c.observe_status("a", status("canary"));
+        assert_eq!(
+            c.stages().unwrap()[0].shadow.as_ref().unwrap().distance_m,
+            60.0
+        );
+        c.take_report(
+            "a",
+            &report("a", 2, 50.0, Some(agreement(v1, 0.01, 0.9)), None),
+        )
+        .unwrap();
+        let a = c.step().unwrap();
+        assert_eq!(
+            a.moves.len(),
+            3,
+            "promote, remove the candidate, widen: {a:?}"
+        );
+        assert_eq!(r.registry.alias("canary", "production").unwrap(), Some(v1));
+        assert_eq!(r.registry.alias("canary", "candidate").unwrap(), None);
+        assert_eq!(r.registry.alias("default", "candidate").unwrap(), Some(v1));
+        let s = c.stages().unwrap();
+        assert_eq!(
+            (s[0].phase.as_str(), s[1].phase.as_str()),
+            ("watch", "shadow")
+        );
+        let log = r.registry.audit(0).unwrap();
+        let promote = log
+            .iter()
+            .find(|e| e.alias.as_deref() == Some("production"))
+            .unwrap();
+        assert_eq!(promote.actor, ROLLOUT_ACTOR);
+        assert!(
+            promote.reason.contains("0.01000") && promote.reason.contains("110 m"),
+            "{}",
+            promote.reason
+        );
+        assert!(c.step().unwrap().moves.is_empty());
+        // A failing second stage stops the rollout there.
+        c.observe_status("b", status("default"));
+        c.take_report(
+            "b",
+            &report("b", 1, 120.0, Some(agreement(v1, 0.2, 0.9)), None),
+        )
+        .unwrap();
+        let a = c.step().unwrap();
+        assert_eq!(a.moves.len(), 1, "{a:?}");
+        assert_eq!(r.registry.alias("default", "candidate").unwrap(), None);
+        let stop = r.registry.audit(0).unwrap().pop().unwrap();
+        assert_eq!(stop.action, AuditAction::AliasRemoved);
+        assert!(
+            stop.reason.contains("stopped in default") && stop.reason.contains("0.20000"),
+            "{}",
+            stop.reason
+        );
+        assert!(
+            c.step().unwrap().moves.is_empty(),
+            "the stopped rollout is not widened again"
+        );
+    }
+
+    #[test]
+    fn without_auto_promote_a_passing_stage_awaits_approval() {
+        let r = rig();
+        let v1 = version(&r.registry, &r.root, 1, true);
+        let v2 = version(&r.registry, &r.root, 2, false);
+        let cfg = RolloutConfig {
+            auto_promote: false,
+            auto_start: false,
+            ..config()
+        };
+        let c = RolloutController::open(r.registry.clone(), &r.db, cfg).unwrap();
+        assert!(c.step().unwrap().moves.is_empty(), "auto_start is off");
+        c.start(v1, "canary", "alice", "go").unwrap();
+        c.observe_status("a", status("canary"));
+        c.take_report(
+            "a",
+            &report("a", 1, 150.0, Some(agreement(v1, 0.01, 0.9)), None),
+        )
+        .unwrap();
+        assert!(c.step().unwrap().moves.is_empty());
+        assert_eq!(c.stages().unwrap()[0].phase, "awaiting_approval");
+        // Refusals say what to do.
+        let e = c
+            .start(v2, "canary", "alice", "go")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not validated"), "{e}");
+        let e = c
+            .promote(v2, "canary", false, "alice", "go")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--force"), "{e}");
+        let e = c
+            .promote(v1, "nowhere", false, "alice", "go")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not a rollout stage"), "{e}");
+        let e = c
+            .promote(VersionId(9), "canary", false, "alice", "go")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("no model version v9"), "{e}");
+        let e = c.rollback("canary", "alice", "go").unwrap_err().to_string();
+        assert!(e.contains("no production"), "{e}");
+        assert!(c.promote(v1, "canary", false, "", "go").is_err());
+        c.promote(v1, "canary", false, "alice", "looks good")
+            .unwrap();
+        assert_eq!(r.registry.alias("canary", "candidate").unwrap(), None);
+        c.step().unwrap();
+        assert_eq!(r.registry.alias("default", "candidate").unwrap(), Some(v1));
+        // The operator's rollback of canary: back to nothing, v1's rollout stops in default.
+        c.rollback("canary", "bob", "customer complaint").unwrap();
+        assert_eq!(r.registry.alias("canary", "production").unwrap(), None);
+        assert_eq!(r.registry.alias("default", "candidate").unwrap(), None);
+        let log = r.registry.audit(0).unwrap();
+        let rb = log
+            .iter()
+            .rev()
+            .find(|e| e.alias.as_deref() == Some("production"))
+            .unwrap();
+        assert_eq!((rb.actor.as_str(), rb.from, rb.to), ("bob", Some(v1), None));
+        assert!(rb.reason.starts_with(ROLLBACK_PREFIX) && rb.reason.contains("customer complaint"));
+        assert!(c.step().unwrap().moves.is_empty());
+    }
+}
