@@ -8,6 +8,9 @@
 //!    `cpu` drive in real time with an untrained `cpu` model (the Lite0 trunk when converted;
 //!    the weights' values do not change the time).
 //!
+//!    The same drive again with a shadow candidate (a copy of the model): production's latency
+//!    with and without shadow, and how many frames the candidate got.
+//!
 //! `RR_BENCH_SECONDS` sets the latency drive's length (default 20 s).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -120,23 +123,31 @@ fn latency(dir: &std::path::Path) {
         .enable_all()
         .build()
         .unwrap();
-    let report = runtime
-        .block_on(agent::run(
-            config,
-            Input::Replay {
-                path: drive,
-                speed: ReplaySpeed::Factor(1.0),
-            },
-            RunOptions {
-                drive_id: "bench".into(),
-                xracer: xracer::XRacerConfig::preset("cpu").unwrap(),
-                model_dir: None,
-                candidate_dir: None,
-                linger: Duration::ZERO,
-            },
-            Arc::new(AtomicBool::new(false)),
-        ))
-        .unwrap();
+    let run = |candidate: Option<std::path::PathBuf>, spool: &str| {
+        let mut config = config.clone();
+        config.spool.dir = dir.join(spool);
+        runtime
+            .block_on(agent::run(
+                config,
+                Input::Replay {
+                    path: drive.clone(),
+                    speed: ReplaySpeed::Factor(1.0),
+                },
+                RunOptions {
+                    drive_id: "bench".into(),
+                    xracer: xracer::XRacerConfig::preset("cpu").unwrap(),
+                    model_dir: None,
+                    candidate_dir: candidate,
+                    linger: Duration::ZERO,
+                },
+                Arc::new(AtomicBool::new(false)),
+            ))
+            .unwrap()
+    };
+    let report = run(None, "spool-latency");
+    // The same drive with a shadow candidate (a copy of the model): what shadow costs
+    // production.
+    let shadowed = run(Some(model.clone()), "spool-shadow");
     let s = &report.stage_ms;
     let f = &report.frames;
     println!(
@@ -168,6 +179,28 @@ fn latency(dir: &std::path::Path) {
         } else {
             "random"
         }
+    );
+    println!();
+    let sh = &shadowed.shadow;
+    println!("## Production with a shadow candidate on the same drive (`[shadow] max_load = 0.5`)");
+    println!();
+    println!(
+        "| p50 ms | p99 ms | maps | frames shadowed | skipped for a newer frame | skipped for the budget | inference production / candidate ms |"
+    );
+    println!("|---:|---:|---:|---:|---:|---:|---|");
+    println!(
+        "| {:.1} (without: {:.1}) | {:.1} (without: {:.1}) | {} | {} of {} | {} | {} | {:.1} / {:.1} |",
+        shadowed.latency_p50_ms,
+        report.latency_p50_ms,
+        shadowed.latency_p99_ms,
+        report.latency_p99_ms,
+        shadowed.roadrunner_maps,
+        sh.frames_shadowed,
+        sh.frames_total,
+        sh.skipped_newer_frame,
+        sh.skipped_budget,
+        sh.production_ms_mean,
+        sh.candidate_ms_mean
     );
     println!();
     println!(

@@ -1160,13 +1160,7 @@ impl RoadRunnerState {
                 self.reporter.skipped(decision);
             }
         }
-        self.score(
-            ctx,
-            stamp,
-            production_map,
-            candidate_map,
-            candidate_installed,
-        );
+        self.score(ctx, stamp, production_map, candidate_map);
         if let Some(r) = self.reporter.take_due(stamp) {
             self.publish_report(ctx, r);
         }
@@ -1234,7 +1228,6 @@ impl RoadRunnerState {
         stamp: u64,
         production: Option<(gridmap::GridMap, f64)>,
         candidate: Option<(gridmap::GridMap, f64)>,
-        candidate_installed: bool,
     ) {
         if production.is_none() && candidate.is_none() {
             return;
@@ -1274,8 +1267,18 @@ impl RoadRunnerState {
             .and_then(|(x, v)| model_frame(x, v, c_ref.as_ref()));
         let candidate_frame = match c {
             Some(f) => CandidateFrame::Ran(f),
-            None if candidate_installed => CandidateFrame::Skipped,
-            None => CandidateFrame::None,
+            None => match (&self.candidate, versions.1.as_deref()) {
+                (Some(cm), Some(version)) => {
+                    let cfg = &cm.model.predictor.manifest().config;
+                    CandidateFrame::Skipped(crate::shadow::ModelId {
+                        version,
+                        rows: cfg.grid_rows.max(1) as usize,
+                        cols: cfg.grid_cols.max(1) as usize,
+                        resolution_m: cfg.resolution_m,
+                    })
+                }
+                _ => CandidateFrame::None,
+            },
         };
         if let Err(e) = self.reporter.frame(stamp, p, candidate_frame) {
             ctx.counters.reject("shadow_score", &e.to_string());

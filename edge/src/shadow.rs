@@ -503,13 +503,38 @@ pub struct ModelFrame<'a> {
     pub reference: Option<&'a Reference>,
 }
 
+impl<'a> ModelFrame<'a> {
+    /// The model and its grid.
+    pub fn id(&self) -> ModelId<'a> {
+        ModelId {
+            version: self.version,
+            rows: self.rows,
+            cols: self.cols,
+            resolution_m: self.resolution_m,
+        }
+    }
+}
+
+/// A model and its grid.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelId<'a> {
+    /// The model's version.
+    pub version: &'a str,
+    /// Grid rows.
+    pub rows: usize,
+    /// Grid columns.
+    pub cols: usize,
+    /// Cell size, metres.
+    pub resolution_m: f64,
+}
+
 /// The candidate on one frame.
 #[derive(Debug, Clone, Copy)]
 pub enum CandidateFrame<'a> {
     /// No candidate is installed.
     None,
-    /// A candidate is installed but skipped the frame.
-    Skipped,
+    /// A candidate is installed but skipped the frame (it is still named in the report).
+    Skipped(ModelId<'a>),
     /// The candidate ran on the frame.
     Ran(ModelFrame<'a>),
 }
@@ -568,7 +593,8 @@ impl ShadowReporter {
     }
 
     /// Counts one frame at `stamp_ns` with production's output (if one runs) and the
-    /// candidate's. While a candidate is installed production is scored only on the frames the
+    /// candidate's. A report names the candidate whenever one is installed, even in a window
+    /// where it skipped every frame (its numbers then NaN, `reliable_cells` 0). While a candidate is installed production is scored only on the frames the
     /// candidate also ran on (both on the same frames), on every frame otherwise.
     pub fn frame(
         &mut self,
@@ -589,8 +615,9 @@ impl ShadowReporter {
                 self.stats.frames_shadowed += 1;
                 true
             }
-            CandidateFrame::Skipped => {
+            CandidateFrame::Skipped(id) => {
                 w.frames_skipped += 1;
+                slot_for(&mut w.candidate, id, &self.settings)?;
                 false
             }
             CandidateFrame::None => true,
@@ -598,7 +625,7 @@ impl ShadowReporter {
         if let Some(p) = &production {
             self.production_ms.0 += p.latency_ms;
             self.production_ms.1 += 1;
-            let a = slot_for(&mut w.production, p, &self.settings)?;
+            let a = slot_for(&mut w.production, &p.id(), &self.settings)?;
             a.add_latency(p.latency_ms);
             if score_production && let Some(r) = p.reference {
                 a.add(p.traversability, p.elevation, r)?;
@@ -607,7 +634,7 @@ impl ShadowReporter {
         if let CandidateFrame::Ran(c) = &candidate {
             self.candidate_ms.0 += c.latency_ms;
             self.candidate_ms.1 += 1;
-            let a = slot_for(&mut w.candidate, c, &self.settings)?;
+            let a = slot_for(&mut w.candidate, &c.id(), &self.settings)?;
             a.add_latency(c.latency_ms);
             if let Some(r) = c.reference {
                 a.add(c.traversability, c.elevation, r)?;
@@ -695,11 +722,11 @@ impl ShadowReporter {
     }
 }
 
-/// The window's agreement of the model of `f`, made (or remade, after a switch the caller did
-/// not close the window for) to fit it.
+/// The window's agreement of model `f`, made (or remade, after a switch the caller did not
+/// close the window for) to fit it.
 fn slot_for<'a>(
     slot: &'a mut Option<Agreement>,
-    f: &ModelFrame<'_>,
+    f: &ModelId<'_>,
     settings: &ShadowSettings,
 ) -> Result<&'a mut Agreement, MetricsError> {
     if !slot
@@ -990,7 +1017,12 @@ mod tests {
             let cand = if i % 2 == 0 {
                 CandidateFrame::Ran(frame("v3", &r.traversability, &r.elevation, &r))
             } else {
-                CandidateFrame::Skipped
+                CandidateFrame::Skipped(ModelId {
+                    version: "v3",
+                    rows: N,
+                    cols: N,
+                    resolution_m: 1.0,
+                })
             };
             rep.frame(
                 t,

@@ -1,7 +1,7 @@
 //! The running agent follows signed model assignments and shadows the candidate (issue 9),
 //! in-process: the test plays the hub on a Zenoh peer (signed assignments on
 //! `hub/assignments/canary`, signed manifests and chunked files of exported model artifacts on
-//! `hub/models/...`), `edge::agent::run` replays a short simulated drive in real time with
+//! `hub/models/...`), `edge::agent::run` replays a short simulated drive at half speed with
 //! a narrow `cpu` model.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
@@ -267,7 +267,7 @@ async fn the_agent_follows_signed_assignments_shadows_the_candidate_and_switches
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     let drive = dir.join("drive.mcap");
-    rr_tests::record_small_drive(&drive, 21, 14.0).unwrap();
+    rr_tests::record_small_drive(&drive, 21, 10.0).unwrap();
     let exported = dir.join("exported");
     let artifact = exported.join("narrow");
     roadrunner::artifact::write_untrained_artifact(&artifact, &narrow_model(), None).unwrap();
@@ -321,7 +321,9 @@ async fn the_agent_follows_signed_assignments_shadows_the_candidate_and_switches
         config,
         Input::Replay {
             path: drive,
-            speed: ReplaySpeed::Factor(1.0),
+            // Half speed: on a busy 2-core machine production alone can take longer than the
+            // cameras' 100 ms, and shadow is skipped whenever a newer frame is due.
+            speed: ReplaySpeed::Factor(0.5),
         },
         RunOptions {
             drive_id: "ro1".into(),
@@ -380,7 +382,7 @@ async fn the_agent_follows_signed_assignments_shadows_the_candidate_and_switches
         report.rejected
     );
     assert!(
-        report.rejected.get("model_refused").is_none(),
+        !report.rejected.contains_key("model_refused"),
         "{:?}",
         report.rejected
     );
@@ -443,15 +445,22 @@ async fn the_agent_follows_signed_assignments_shadows_the_candidate_and_switches
     assert!(shadowed > 0 && shadowed <= report.shadow.frames_shadowed);
     for r in &reports {
         assert_eq!(r.vehicle_id, VEHICLE);
-        assert_eq!(
-            r.frames_total,
-            r.frames_shadowed + r.frames_skipped,
-            "{r:?}"
-        );
         if let Some(c) = &r.candidate {
+            // With a candidate installed, every frame is shadowed or skipped.
+            assert_eq!(
+                r.frames_total,
+                r.frames_shadowed + r.frames_skipped,
+                "{r:?}"
+            );
             assert_eq!(c.model_version, "v2");
-            assert!(r.frames_shadowed > 0);
-            assert!(c.latency_ms_mean > 0.0);
+            if r.frames_shadowed > 0 {
+                assert!(c.latency_ms_mean > 0.0, "{c:?}");
+            } else {
+                assert_eq!(c.reliable_cells, 0);
+                assert!(c.latency_ms_mean.is_nan());
+            }
+        } else {
+            assert_eq!((r.frames_shadowed, r.frames_skipped), (0, 0), "{r:?}");
         }
         let p = r.production.as_ref().unwrap();
         assert!(p.model_version == "v1" || p.model_version == "v3", "{p:?}");
