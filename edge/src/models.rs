@@ -14,7 +14,8 @@
 //! ```text
 //! production          symlink to slots/a or slots/b (what the agent loads), replaced by rename
 //! slots/a, slots/b    installed artifacts (weights.safetensors, manifest.json, version)
-//! slots/state.json    the active and the previous slot with their versions (for rollback)
+//! slots/state.json    the active and the previous slot with their versions (for rollback), or
+//!                     the shadow candidate installed in the other slot
 //! staging/<version>/  files being fetched (<name>.part) or verified (<name>)
 //! ```
 //!
