@@ -107,7 +107,7 @@ roadrunner-report: setup
 	scripts/roadrunner-report $(RESULTS_OUT)
 
 bench: setup
-	cargo bench --locked -p rr-gridmap -p rr-sim -p rr-xracer -p rr-hindsight -p rr-roadrunner -p rr-edge -p rr-hub --benches
+	cargo bench --locked -p rr-gridmap -p rr-sim -p rr-xracer -p rr-hindsight -p rr-roadrunner -p rr-edge -p rr-hub -p rr-tests --benches
 
 clean:
 	cargo clean
