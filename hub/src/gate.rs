@@ -308,6 +308,11 @@ pub struct GateConfig {
     pub hazard_range: HazardRange,
     /// Headline metrics on which the candidate must be strictly better than X-Racer.
     pub beat_xracer_on: Vec<HeadlineMetric>,
+    /// How far the candidate may fall short of X-Racer on `beat_xracer_on` and still pass, as a
+    /// fraction of X-Racer's value (0, the default: it must be strictly better). Only for runs
+    /// whose models cannot be trained to beat X-Racer in the time they have (`make demo`, the
+    /// end-to-end tests); the report still shows both numbers.
+    pub xracer_margin: f64,
     /// Allowed regressions against production.
     pub tolerances: Tolerances,
     /// Largest fraction of labelled cells the candidate may leave unknown (NaN); such cells are
@@ -344,6 +349,7 @@ impl Default for GateConfig {
                 HeadlineMetric::TraversabilityMse,
                 HeadlineMetric::ElevationMae,
             ],
+            xracer_margin: 0.0,
             tolerances: Tolerances::default(),
             max_missing_fraction: 0.01,
             rr_train: None,
@@ -412,6 +418,12 @@ impl GateConfig {
             if self.beat_xracer_on[..i].contains(m) {
                 return bad(format!("beat_xracer_on lists {m:?} twice"));
             }
+        }
+        if !(self.xracer_margin.is_finite() && self.xracer_margin >= 0.0) {
+            return bad(format!(
+                "xracer_margin = {} must be finite and non-negative (0: strictly beat X-Racer)",
+                self.xracer_margin
+            ));
         }
         let t = &self.tolerances;
         for (name, v) in [
@@ -677,20 +689,30 @@ pub fn decide(
 ) -> Decision {
     let range = &config.hazard_range;
     let mut checks = Vec::new();
+    let margin = config.xracer_margin;
     for &metric in &config.beat_xracer_on {
         let xr = xracer.value(metric);
+        let (limit, bound) = match (metric.higher_is_better(), margin > 0.0) {
+            (true, false) => (xr, Bound::Above),
+            (false, false) => (xr, Bound::Below),
+            (true, true) => (xr.map(|v| v * (1.0 - margin)), Bound::AtLeast),
+            (false, true) => (xr.map(|v| v * (1.0 + margin)), Bound::AtMost),
+        };
         checks.push(make_check(CheckSpec {
-            name: format!("{} vs X-Racer", metric.label(range)),
+            name: if margin > 0.0 {
+                format!(
+                    "{} vs X-Racer (within a margin of {margin})",
+                    metric.label(range)
+                )
+            } else {
+                format!("{} vs X-Racer", metric.label(range))
+            },
             metric: Some(metric),
             candidate: candidate.value(metric),
             reference_name: SOURCE_XRACER,
             reference: xr,
-            limit: xr,
-            bound: if metric.higher_is_better() {
-                Bound::Above
-            } else {
-                Bound::Below
-            },
+            limit,
+            bound,
         }));
     }
     checks.push(make_check(CheckSpec {
@@ -1690,6 +1712,38 @@ mod tests {
         let d = decide(&cfg, &metrics(0.04, 0.8, Some(0.1)), &xracer, None);
         assert_eq!(failed(&d), vec!["hazard F1 ≥ 25 m vs X-Racer"]);
         assert_eq!(d.checks[2].comparison, ">");
+    }
+
+    #[test]
+    fn a_margin_admits_a_candidate_within_it_of_xracer_and_no_further() {
+        let cfg = GateConfig {
+            beat_xracer_on: HeadlineMetric::ALL.to_vec(),
+            xracer_margin: 1.0,
+            ..GateConfig::default()
+        };
+        cfg.validate().unwrap();
+        let xracer = metrics(0.050, 0.90, Some(0.70));
+        // MSE up to 2x X-Racer's, MAE up to 2x, F1 down to 0 (1 - 1.0 of 0.70).
+        let d = decide(&cfg, &metrics(0.099, 1.79, Some(0.0)), &xracer, None);
+        assert!(d.validated, "{}", d.reason);
+        let d = decide(&cfg, &metrics(0.101, 1.79, Some(0.2)), &xracer, None);
+        assert_eq!(
+            failed(&d),
+            vec!["traversability MSE vs X-Racer (within a margin of 1)"]
+        );
+        assert_eq!(d.checks[0].limit, Some(0.1));
+        for bad in [-0.1, f64::NAN, f64::INFINITY] {
+            let cfg = GateConfig {
+                xracer_margin: bad,
+                ..GateConfig::default()
+            };
+            assert!(
+                cfg.validate()
+                    .unwrap_err()
+                    .to_string()
+                    .contains("xracer_margin")
+            );
+        }
     }
 
     #[test]
