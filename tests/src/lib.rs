@@ -115,3 +115,23 @@ pub fn record_drive(
     .map(|_| ())
     .map_err(|e| e.to_string())
 }
+
+/// Distance the drive's `/odom` covers, metres (first to last message).
+pub fn odometry_span_m(drive: &Path) -> Result<f64, String> {
+    use gridmap::recording::{ReadFilter, RecordingReader};
+    let r = RecordingReader::open(drive).map_err(|e| format!("{}: {e}", drive.display()))?;
+    let mut first = None;
+    let mut last = None;
+    for m in r.read(&ReadFilter::new().topic("/odom")) {
+        let d = m
+            .and_then(|m| m.decode::<rr_proto::roadrunner::v1::Odometry>())
+            .map_err(|e| format!("{}: /odom: {e}", drive.display()))?
+            .distance_travelled_m;
+        first.get_or_insert(d);
+        last = Some(d);
+    }
+    match (first, last) {
+        (Some(a), Some(b)) => Ok(b - a),
+        _ => Err(format!("{}: no /odom messages", drive.display())),
+    }
+}

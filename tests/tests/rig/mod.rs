@@ -8,9 +8,8 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use gridmap::recording::{ReadFilter, RecordingReader};
 use prost::Message;
-use rr_proto::roadrunner::v1::{Odometry, SegmentManifest};
+use rr_proto::roadrunner::v1::SegmentManifest;
 use rr_tests::{free_port, record_drive, workspace_binary};
 use serde_json::Value;
 
@@ -35,17 +34,7 @@ pub struct Rig {
 
 /// Distance the drive's odometry covers, metres.
 pub fn odometry_span_m(drive: &Path) -> f64 {
-    let r = RecordingReader::open(drive).unwrap();
-    let d: Vec<f64> = r
-        .read(&ReadFilter::new().topic("/odom"))
-        .map(|m| {
-            m.unwrap()
-                .decode::<Odometry>()
-                .unwrap()
-                .distance_travelled_m
-        })
-        .collect();
-    d.last().unwrap() - d.first().unwrap()
+    rr_tests::odometry_span_m(drive).unwrap()
 }
 
 impl Rig {
