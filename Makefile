@@ -22,10 +22,10 @@ DEMO_OUT ?= $(CURDIR)/out/demo
 REPORT_OUT ?= $(CURDIR)/out/xracer-report
 LABEL_OUT ?= $(CURDIR)/out/hindsight-report
 
-.PHONY: help setup build test lint unit demo bench xracer-report hindsight-report roadrunner-report clean distclean
+.PHONY: help setup build test lint unit demo demo-components bench xracer-report hindsight-report roadrunner-report clean distclean
 
 help:
-	@echo "make demo | make test | make bench | make build | make clean"
+	@echo "make demo | make test | make bench | make build | make demo-components | make clean"
 
 $(SETUP_STAMP): requirements.txt requirements.lock scripts/setup-python scripts/convert-efficientnet-weights
 	scripts/setup-python
@@ -44,7 +44,18 @@ unit: setup
 
 test: lint unit
 
+# The flywheel on localhost (tests/src/bin/rr-demo.rs): three simulated vehicles drive and
+# upload, the hub (also the Zenoh router) ingests, labels, trains, gates, registers and rolls
+# the model out canary -> default on shadow-mode evidence; a summary table at the end.
+FLYWHEEL_OUT ?= $(CURDIR)/out/flywheel
+FLEET_BINS := -p rr-hub -p rr-edge -p rr-training-jobs -p rr-model-registry -p rr-tests
 demo: setup
+	cargo build --release --locked $(FLEET_BINS) --bins
+	target/release/rr-demo --out $(FLYWHEEL_OUT)
+
+# Each component on its own: recording, simulator, X-Racer, hindsight dataset, evaluation, a
+# short training run.
+demo-components: setup
 	cargo build --release --locked -p rr-gridmap -p rr-sim -p rr-xracer -p rr-hindsight -p rr-training-jobs --bins
 	target/release/rr-recording demo --out $(DEMO_OUT)
 	target/release/rr-sim record --world oak-savanna:7 --route trail --duration 10s --preset cpu \
@@ -107,6 +118,7 @@ roadrunner-report: setup
 	scripts/roadrunner-report $(RESULTS_OUT)
 
 bench: setup
+	cargo build --release --locked $(FLEET_BINS) --bins
 	cargo bench --locked -p rr-gridmap -p rr-sim -p rr-xracer -p rr-hindsight -p rr-roadrunner -p rr-edge -p rr-hub -p rr-tests --benches
 
 clean:
