@@ -796,7 +796,9 @@ fn summarise(checks: &[Check], validated: bool, has_production: bool) -> String 
                     c.name.trim_end_matches(" vs X-Racer"),
                     fmt_value(c.candidate),
                     c.comparison,
-                    fmt_value(c.reference)
+                    // Strictly beating X-Racer: its value is the limit; with a margin, the
+                    // limit is what the candidate was held to.
+                    fmt_value(c.limit)
                 )
             })
             .collect();

@@ -192,7 +192,9 @@ fn run(cli: &Cli) -> Result<()> {
         let d1 = out.join(format!("drive-{v}-1.mcap"));
         let d2 = out.join(format!("drive-{v}-2.mcap"));
         rr_tests::record_drive(&d1, s1, cli.drive_s, &[]).map_err(anyhow::Error::msg)?;
+        demo.say(&format!("  {}", d1.display()));
         rr_tests::record_drive(&d2, s2, cli.shadow_drive_s, &[]).map_err(anyhow::Error::msg)?;
+        demo.say(&format!("  {}", d2.display()));
         first_m.insert(
             v,
             rr_tests::odometry_span_m(&d1).map_err(anyhow::Error::msg)?,
@@ -201,7 +203,6 @@ fn run(cli: &Cli) -> Result<()> {
         second.push(d2);
     }
     let total_m: f64 = first_m.values().sum();
-    let min_m = first_m.values().cloned().fold(f64::INFINITY, f64::min);
 
     // The hub: signing key, Zenoh router, hub.toml.
     let key_file = out.join("hub-signing.key");
@@ -232,7 +233,7 @@ poll_interval_ms = 200
 accept = ["car-1", "car-2", "car-3"]
 [labels]
 drive_idle_s = 8.0
-# One snapshot once (nearly) every first drive is labelled.
+# One snapshot once 90 % of the first drives is labelled (so the test world is in it).
 snapshot_every_km = {snapshot_km}
 test_worlds = ["{test_world}"]
 shard_samples = 16
@@ -262,7 +263,7 @@ assignment_period_s = 1.0
 "#,
             data = data.display(),
             zenoh = zenoh_json5.display(),
-            snapshot_km = (total_m - 0.5 * min_m) / 1000.0,
+            snapshot_km = 0.9 * total_m / 1000.0,
             steps = cli.train_steps,
             key = key_file.display(),
         ),
@@ -282,7 +283,7 @@ assignment_period_s = 1.0
         total_m
     ));
     let mut edges = Vec::new();
-    for (i, (v, group, _, s1)) in VEHICLES.iter().enumerate() {
+    for (i, (v, group, s1, _)) in VEHICLES.iter().enumerate() {
         edges.push(start_edge(
             &demo, v, group, *s1, &first[i], None, "1", true,
         )?);
@@ -643,16 +644,22 @@ fn summary(
     line("## Model versions (gate on the snapshot's test split; shadow on the vehicles)\n".into());
     line("| version | status | aliases | gate: traversability MSE (model / X-Racer) | gate: elevation MAE m (model / X-Racer) |".into());
     line("|---|---|---|---|---|".into());
-    let gate = &show["gate_report"]["report"];
+    // The gate's checks of v1 (the version the demo rolls out): candidate vs X-Racer.
+    let checks = show["gate_report"]["report"]["checks"].clone();
     for m in models.as_array().into_iter().flatten() {
         let is_v1 = m["version"] == "v1";
         let metric = |name: &str| {
-            if !is_v1 {
-                return "-".to_string();
+            let check = checks
+                .as_array()
+                .into_iter()
+                .flatten()
+                .find(|c| c["metric"] == name);
+            match check {
+                Some(c) if is_v1 => {
+                    format!("{} / {}", num(&c["candidate"], 4), num(&c["reference"], 4))
+                }
+                _ => "-".to_string(),
             }
-            let c = &gate["candidate"][name];
-            let x = &gate["xracer"][name];
-            format!("{} / {}", num(c, 4), num(x, 4))
         };
         line(format!(
             "| {} | {} | {} | {} | {} |",
@@ -672,16 +679,30 @@ fn summary(
     }
     line(String::new());
     line("Shadow evidence of v1 (MSE vs X-Racer's reliable cells, distance-weighted):\n".into());
-    line("| stage | phase | distance m | v1 MSE | production MSE |".into());
+    line("| stage | phase | distance m | v1 MSE | previous production MSE |".into());
     line("|---|---|---:|---:|---:|".into());
+    // Distance-weighted means from the evidence's sums (hub::rollout::AgreementAggregate).
+    let mse = |a: &Value| -> Value {
+        match (a["mse_distance"].as_f64(), a["distance_m"].as_f64()) {
+            (Some(sum), Some(d)) if d > 0.0 => Value::from(sum / d),
+            _ => Value::Null,
+        }
+    };
     for e in show["evidence"].as_array().into_iter().flatten() {
+        let phase = e["phase"].as_str().unwrap_or("?");
+        // In the shadow phase v1 is the candidate; in the production phase (the regression
+        // watch) it is production.
+        let (v1, other) = if phase == "shadow" {
+            (mse(&e["candidate"]), mse(&e["production"]))
+        } else {
+            (mse(&e["production"]), Value::Null)
+        };
         line(format!(
-            "| {} | {} | {} | {} | {} |",
+            "| {} | {phase} | {} | {} | {} |",
             e["group"].as_str().unwrap_or("?"),
-            e["phase"].as_str().unwrap_or("?"),
             num(&e["distance_m"], 1),
-            num(&e["candidate_mse"], 4),
-            num(&e["production_mse"], 4),
+            num(&v1, 4),
+            num(&other, 4),
         ));
     }
     line(String::new());
