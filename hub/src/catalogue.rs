@@ -287,6 +287,29 @@ fn key(a: &str, b: &str) -> String {
     format!("{a}/{b}")
 }
 
+/// The snapshots as a Markdown table (header, one row each), as `rr-hub catalogue` and
+/// `rr-fleet datasets list` print them.
+pub fn snapshot_table(snapshots: &[SnapshotRecord]) -> String {
+    let mut out = String::from(
+        "| snapshot | parent | segments | km (new) | train | val | test |\n|---|---|---:|---:|---:|---:|---:|\n",
+    );
+    for s in snapshots {
+        let n = |k: &str| s.samples.get(k).copied().unwrap_or(0);
+        out.push_str(&format!(
+            "| {} | {} | {} | {:.2} ({:+.2}) | {} | {} | {} |\n",
+            &s.id[..12.min(s.id.len())],
+            s.parent.as_deref().map_or("-", |p| &p[..12.min(p.len())]),
+            s.segments,
+            s.distance_m / 1000.0,
+            s.new_distance_m / 1000.0,
+            n("train"),
+            n("val"),
+            n("test")
+        ));
+    }
+    out
+}
+
 impl Catalogue {
     /// Opens (or creates) the catalogue at `path` (a directory, by convention
     /// `<data>/catalogue.sled`). sled holds a lock: one process at a time.

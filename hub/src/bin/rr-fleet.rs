@@ -399,22 +399,7 @@ fn run(cli: Cli) -> Result<()> {
             if json {
                 return print_json(&snaps);
             }
-            println!("| snapshot | parent | segments | km (new) | train | val | test |");
-            println!("|---|---|---:|---:|---:|---:|---:|");
-            for s in &snaps {
-                let n = |k: &str| s.samples.get(k).copied().unwrap_or(0);
-                println!(
-                    "| {} | {} | {} | {:.2} ({:+.2}) | {} | {} | {} |",
-                    &s.id[..12.min(s.id.len())],
-                    s.parent.as_deref().map_or("-", |p| &p[..12.min(p.len())]),
-                    s.segments,
-                    s.distance_m / 1000.0,
-                    s.new_distance_m / 1000.0,
-                    n("train"),
-                    n("val"),
-                    n("test")
-                );
-            }
+            print!("{}", hub::catalogue::snapshot_table(&snaps));
             println!("{} snapshots", snaps.len());
             Ok(())
         }

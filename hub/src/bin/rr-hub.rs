@@ -519,22 +519,7 @@ fn catalogue(data: &std::path::Path, json: bool) -> Result<()> {
         );
     }
     println!();
-    println!("| snapshot | parent | segments | km (new) | train | val | test |");
-    println!("|---|---|---:|---:|---:|---:|---:|");
-    for s in &snapshots {
-        let n = |k: &str| s.samples.get(k).copied().unwrap_or(0);
-        println!(
-            "| {} | {} | {} | {:.2} ({:+.2}) | {} | {} | {} |",
-            &s.id[..12.min(s.id.len())],
-            s.parent.as_deref().map_or("-", |p| &p[..12.min(p.len())]),
-            s.segments,
-            s.distance_m / 1000.0,
-            s.new_distance_m / 1000.0,
-            n("train"),
-            n("val"),
-            n("test")
-        );
-    }
+    print!("{}", hub::catalogue::snapshot_table(&snapshots));
     println!();
     println!(
         "{} vehicles, {} drives, {} segments, {:.2} km, {:.1} MB; {} segments labelled ({} samples); {} snapshots",
