@@ -344,6 +344,13 @@ fn evidence_key(group: &str, phase: Phase, version: VersionId, since_seq: u64) -
     format!("{group}/{}/{:020}/{since_seq:020}", phase.name(), version.0)
 }
 
+/// One shadow report's window, as the evidence records it.
+struct WindowReport<'a> {
+    vehicle: &'a str,
+    window_end: u64,
+    distance_m: f64,
+}
+
 /// The shadow gate's verdict on a stage's evidence.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GateVerdict {
@@ -839,35 +846,27 @@ impl RolloutController {
                 c.version
             )),
             (Some(c), Some((_, agreement))) => {
-                let key = evidence_key(&group, Phase::Shadow, c.version, c.audit_seq);
-                let mut e = self.load(&key)?.unwrap_or_else(|| {
-                    Evidence::new(&group, Phase::Shadow, c.version, c.audit_seq)
-                });
-                if e.frozen_unix_ms.is_some() {
-                    Err(format!("{key} has its distance already"))
-                } else if e
-                    .last_window_end_ns
-                    .get(vehicle)
-                    .is_some_and(|last| window_end <= *last)
-                {
-                    Err(format!("a window of {vehicle} not after its last one"))
-                } else {
-                    e.production_version = production;
-                    e.candidate.add(agreement, d);
-                    if let Some((pv, pa)) = prod
-                        && Some(pv) == production
-                    {
-                        e.production.add(pa, d);
-                    }
-                    e.distance_m += d;
-                    e.reports += 1;
-                    e.last_window_end_ns.insert(vehicle.into(), window_end);
-                    if e.candidate.distance_m >= self.config.min_distance_m {
-                        e.frozen_unix_ms = Some(now_ms());
-                    }
-                    self.store(&e)?;
-                    Ok(key)
-                }
+                let report = WindowReport {
+                    vehicle,
+                    window_end,
+                    distance_m: d,
+                };
+                self.record_window(
+                    &group,
+                    Phase::Shadow,
+                    (c.version, c.audit_seq),
+                    &report,
+                    |e| {
+                        e.production_version = production;
+                        e.candidate.add(agreement, d);
+                        if let Some((pv, pa)) = prod
+                            && Some(pv) == production
+                        {
+                            e.production.add(pa, d);
+                        }
+                        e.candidate.distance_m >= self.config.min_distance_m
+                    },
+                )?
             }
         };
         let production_outcome = match (&aliases.production, prod) {
@@ -878,36 +877,68 @@ impl RolloutController {
                 p.version
             )),
             (Some(p), Some((_, agreement))) => {
-                let key = evidence_key(&group, Phase::Production, p.version, p.audit_seq);
-                let mut e = self.load(&key)?.unwrap_or_else(|| {
-                    Evidence::new(&group, Phase::Production, p.version, p.audit_seq)
-                });
-                if e.frozen_unix_ms.is_some() {
-                    Err(format!("{key} has its distance already"))
-                } else if e
-                    .last_window_end_ns
-                    .get(vehicle)
-                    .is_some_and(|last| window_end <= *last)
-                {
-                    Err(format!("a window of {vehicle} not after its last one"))
-                } else {
-                    e.production_version = Some(p.version);
-                    e.production.add(agreement, d);
-                    e.distance_m += d;
-                    e.reports += 1;
-                    e.last_window_end_ns.insert(vehicle.into(), window_end);
-                    if e.production.distance_m >= self.config.watch_distance_m {
-                        e.frozen_unix_ms = Some(now_ms());
-                    }
-                    self.store(&e)?;
-                    Ok(key)
-                }
+                let report = WindowReport {
+                    vehicle,
+                    window_end,
+                    distance_m: d,
+                };
+                self.record_window(
+                    &group,
+                    Phase::Production,
+                    (p.version, p.audit_seq),
+                    &report,
+                    |e| {
+                        e.production_version = Some(p.version);
+                        e.production.add(agreement, d);
+                        e.production.distance_m >= self.config.watch_distance_m
+                    },
+                )?
             }
         };
         Ok(ReportOutcome {
             shadow,
             production: production_outcome,
         })
+    }
+
+    /// Adds one report window to the evidence of (`group`, `phase`, version since audit
+    /// entry): refused once the record has its distance, or when the window is not after the
+    /// vehicle's last one (a replay); `add` folds the agreement in and says whether the record
+    /// now has its distance (it is frozen then, so a verdict never changes after a restart).
+    fn record_window(
+        &self,
+        group: &str,
+        phase: Phase,
+        (version, since_seq): (VersionId, u64),
+        report: &WindowReport<'_>,
+        add: impl FnOnce(&mut Evidence) -> bool,
+    ) -> Result<Result<String, String>, RolloutError> {
+        let key = evidence_key(group, phase, version, since_seq);
+        let mut e = self
+            .load(&key)?
+            .unwrap_or_else(|| Evidence::new(group, phase, version, since_seq));
+        if e.frozen_unix_ms.is_some() {
+            return Ok(Err(format!("{key} has its distance already")));
+        }
+        if e.last_window_end_ns
+            .get(report.vehicle)
+            .is_some_and(|last| report.window_end <= *last)
+        {
+            return Ok(Err(format!(
+                "a window of {} not after its last one",
+                report.vehicle
+            )));
+        }
+        let complete = add(&mut e);
+        e.distance_m += report.distance_m;
+        e.reports += 1;
+        e.last_window_end_ns
+            .insert(report.vehicle.into(), report.window_end);
+        if complete {
+            e.frozen_unix_ms = Some(now_ms());
+        }
+        self.store(&e)?;
+        Ok(Ok(key))
     }
 
     fn audit_entry(&self, seq: u64) -> Result<Option<AuditEntry>, RolloutError> {
