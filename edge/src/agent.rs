@@ -231,6 +231,12 @@ enum SpoolCommand {
     },
     /// The hub's acknowledgement of a segment.
     Ack(AckRequest),
+    /// A shadow disagreement's clip, in the spool's log time: its segments go to the hub first.
+    MarkClip {
+        start_ns: u64,
+        end_ns: u64,
+        reason: String,
+    },
     /// Finalise the open segment now (the input ended), so the hub can take it.
     Finalise(tokio::sync::oneshot::Sender<()>),
 }
@@ -462,6 +468,16 @@ fn spool_thread(
                 let r = spool.finalise_open().map(|_| ());
                 refresh(&spool, &mut last_shape, true);
                 let _ = done.send(());
+                r
+            }
+            SpoolCommand::MarkClip {
+                start_ns,
+                end_ns,
+                reason,
+            } => {
+                // Marking changes the order, not the shape the refresh below watches.
+                let r = spool.mark_clip(start_ns, end_ns, &reason);
+                refresh(&spool, &mut last_shape, true);
                 r
             }
             SpoolCommand::Message(m) => spool
@@ -846,6 +862,8 @@ struct RoadRunnerState {
     now_log: u64,
     ended: bool,
     reporter: ShadowReporter,
+    /// Disagreement clips the spool queue had no room for yet, oldest first.
+    clips_to_mark: VecDeque<SpoolCommand>,
     budget: ShadowBudget,
     clock: Instant,
     stage_sum: StageTimes,
@@ -872,6 +890,7 @@ impl RoadRunnerState {
             now_log: 0,
             ended: false,
             reporter: ShadowReporter::new(&ctx.vehicle_id, &ctx.shadow),
+            clips_to_mark: VecDeque::new(),
             budget: ShadowBudget::new(ctx.shadow.max_load),
             clock: Instant::now(),
             stage_sum: StageTimes::default(),
@@ -1307,6 +1326,53 @@ impl RoadRunnerState {
                     "shadow: disagreement event at {stamp} ns: {}",
                     e.reason
                 );
+                self.queue_clip(stamp, &e);
+            }
+        }
+        self.hand_off_clips(ctx, false);
+    }
+
+    /// Queues the clip of event `e` (of the frame stamped `stamp`) for the spool. The event's
+    /// clip is in sensor time and segments are in log time (arrival time with Zenoh input), so
+    /// the clip moves by their difference at this frame.
+    fn queue_clip(&mut self, stamp: u64, e: &pb::DisagreementEvent) {
+        let ns =
+            |t: &Option<rr_proto::Timestamp>| t.as_ref().and_then(rr_proto::timestamp_to_nanos);
+        let (Some(start), Some(end)) = (ns(&e.clip_start), ns(&e.clip_end)) else {
+            return;
+        };
+        let shift = i128::from(self.now_log) - i128::from(stamp);
+        let to_log = |t: u64| u64::try_from((i128::from(t) + shift).max(0)).unwrap_or(u64::MAX);
+        self.clips_to_mark.push_back(SpoolCommand::MarkClip {
+            start_ns: to_log(start),
+            end_ns: to_log(end),
+            reason: e.reason.clone(),
+        });
+    }
+
+    /// Sends the queued clips to the spool thread. A full queue keeps them for the next frame
+    /// rather than delaying production; `block` (the thread is ending) waits instead.
+    fn hand_off_clips(&mut self, ctx: &RoadRunnerContext, block: bool) {
+        while let Some(cmd) = self.clips_to_mark.pop_front() {
+            let sent = if block {
+                ctx.spool_tx.send(cmd).map_err(|_| ())
+            } else {
+                match ctx.spool_tx.try_send(cmd) {
+                    Ok(()) => Ok(()),
+                    Err(TrySendError::Full(cmd)) => {
+                        self.clips_to_mark.push_front(cmd);
+                        return;
+                    }
+                    Err(TrySendError::Disconnected(_)) => Err(()),
+                }
+            };
+            if sent.is_err() {
+                tracing::warn!(
+                    left = self.clips_to_mark.len() + 1,
+                    "shadow: the spool is closed; disagreement clips not marked"
+                );
+                self.clips_to_mark.clear();
+                return;
             }
         }
     }
@@ -1415,6 +1481,7 @@ fn roadrunner_thread(
     if let Some(r) = st.reporter.close(0) {
         st.publish_report(&ctx, r);
     }
+    st.hand_off_clips(&ctx, true);
     st.output()
 }
 

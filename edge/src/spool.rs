@@ -11,6 +11,7 @@
 //! <dir>/segments/<segment_id>.mcap.tmp-*     the open segment (gridmap's writer's temporary name)
 //! <dir>/acked/<segment_id>                   the hub acknowledged the segment: it may be evicted
 //! <dir>/state.json                           next sequence number and gaps not yet in a manifest
+//! <dir>/clips.json                           clips marked for upload first (see below)
 //! ```
 //!
 //! # Crash safety
@@ -32,6 +33,16 @@
 //! recorded as a [`SpoolGap`]: it goes into the manifest of the next segment that is finalised and
 //! onto that segment's [`GAP_TOPIC`], and it is kept in `state.json` until then, so neither a
 //! restart nor the eventual upload hides it.
+//!
+//! # Marked clips
+//!
+//! [`Spooler::mark_clip`] records a span of log time worth uploading before the rest (a shadow
+//! disagreement); a finalised segment whose time range overlaps one is [`SegmentEntry::marked`],
+//! and the upload index offers it first. The clips live in `clips.json` (rewritten atomically on
+//! every mark), not in the manifests: a clip reaches into the future, so it can mark a segment
+//! that is finalised long after, and it can mark one finalised long before, whose manifest must
+//! not change. A clip that ends before the oldest segment still on disk can mark nothing any more
+//! and is dropped, which keeps the file as small as the spool's backlog.
 
 use std::collections::BTreeMap;
 use std::fs::{self, File, OpenOptions};
@@ -55,6 +66,10 @@ pub const RECOVERED_TAG: &str = "recovered";
 const SEGMENT_EXT: &str = "mcap";
 const MANIFEST_SUFFIX: &str = ".manifest.pb";
 const STATE_FILE: &str = "state.json";
+const CLIPS_FILE: &str = "clips.json";
+/// Most clips kept; beyond it the oldest go (a clip is at least a few seconds, so this is hours
+/// of continuous disagreement, far more than a spool's backlog).
+const MAX_CLIPS: usize = 4096;
 /// Most latched messages kept (a drive has a handful of static transforms).
 const MAX_LATCHED: usize = 256;
 
@@ -91,6 +106,14 @@ pub enum SpoolError {
     /// A segment id that the spool does not hold.
     #[error("spool: no finalised segment `{0}`")]
     UnknownSegment(String),
+    /// A clip whose end is before its start.
+    #[error("spool: clip {start_ns}..{end_ns} ns ends before it starts; give the start first")]
+    InvalidClip {
+        /// The start given, ns.
+        start_ns: u64,
+        /// The end given, ns.
+        end_ns: u64,
+    },
 }
 
 impl SpoolError {
@@ -200,6 +223,33 @@ pub struct SegmentEntry {
     pub path: PathBuf,
     /// Whether the hub acknowledged it.
     pub acked: bool,
+    /// Whether its time range overlaps a clip marked with [`Spooler::mark_clip`]: the upload
+    /// offers it before the others.
+    pub marked: bool,
+}
+
+/// A span of log time marked for upload first, as `clips.json` keeps it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MarkedClip {
+    /// First instant of the clip, ns of log time.
+    pub start_ns: u64,
+    /// Last instant of the clip, ns of log time.
+    pub end_ns: u64,
+    /// Why it was marked (e.g. the disagreement event's reason).
+    pub reason: String,
+}
+
+impl MarkedClip {
+    /// Whether the clip overlaps the closed range `[start_ns, end_ns]`.
+    pub fn overlaps(&self, start_ns: u64, end_ns: u64) -> bool {
+        self.start_ns <= end_ns && start_ns <= self.end_ns
+    }
+}
+
+/// The content of `clips.json`.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+struct ClipsFile {
+    clips: Vec<MarkedClip>,
 }
 
 /// What [`Spooler::open`] found and repaired.
@@ -247,6 +297,10 @@ pub struct SpoolStats {
     pub pending_bytes: u64,
     /// Finalised segments the hub has not acknowledged.
     pub pending_segments: u64,
+    /// Clips marked for upload first by this process.
+    pub clips_marked: u64,
+    /// Of the unacknowledged segments, those holding a marked clip.
+    pub pending_marked: u64,
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -307,6 +361,8 @@ pub struct Spooler {
     state: SpoolState,
     /// Finalised segments by sequence number.
     finalised: BTreeMap<u64, SegmentEntry>,
+    /// Clips marked for upload first, as in `clips.json`, oldest first.
+    clips: Vec<MarkedClip>,
     open: Option<OpenSegment>,
     /// Cumulative odometry distance at the end of the last finalised segment, so the next one
     /// counts the stretch between its first odometry message and the previous one's last.
@@ -341,12 +397,14 @@ impl Spooler {
         }
         let lock = SpoolLock::acquire(&config.dir)?;
         let state = load_state(&config.dir.join(STATE_FILE))?;
+        let clips = load_clips(&config.dir.join(CLIPS_FILE))?;
         let mut spool = Self {
             config,
             segments_dir,
             acked_dir,
             state,
             finalised: BTreeMap::new(),
+            clips,
             open: None,
             last_odometry_m: None,
             last_gap_save_ns: 0,
@@ -360,6 +418,9 @@ impl Spooler {
             spool.state.pending_gaps.push(gap);
         }
         spool.repair(&mut report)?;
+        if spool.prune_clips() {
+            spool.save_clips()?;
+        }
         report.segments = spool.finalised.len();
         report.acked = spool.finalised.values().filter(|s| s.acked).count();
         report.pending_gaps = spool.state.pending_gaps.len();
@@ -386,6 +447,86 @@ impl Spooler {
     /// Finalised segments the hub has not acknowledged, oldest first: the upload queue.
     pub fn pending(&self) -> impl Iterator<Item = &SegmentEntry> {
         self.finalised.values().filter(|s| !s.acked)
+    }
+
+    /// Clips marked for upload first that can still mark a segment, oldest first.
+    pub fn clips(&self) -> &[MarkedClip] {
+        &self.clips
+    }
+
+    /// Marks `[start_ns, end_ns]` of log time for upload first: every finalised segment that
+    /// overlaps it is [`SegmentEntry::marked`] now, the open one and later ones when they are
+    /// finalised. Durable when it returns (`clips.json` is rewritten atomically); a clip that
+    /// can mark nothing any more (it ends before every segment on disk) is not kept.
+    pub fn mark_clip(
+        &mut self,
+        start_ns: u64,
+        end_ns: u64,
+        reason: &str,
+    ) -> Result<(), SpoolError> {
+        if end_ns < start_ns {
+            return Err(SpoolError::InvalidClip { start_ns, end_ns });
+        }
+        let clip = MarkedClip {
+            start_ns,
+            end_ns,
+            reason: reason.to_string(),
+        };
+        let mut clips = self.clips.clone();
+        if !clips.contains(&clip) {
+            clips.push(clip.clone());
+        }
+        let oldest = self.oldest_start_ns();
+        let mut kept = clips.clone();
+        retain_live_clips(&mut kept, oldest);
+        write_atomically(&self.config.dir.join(CLIPS_FILE), &clips_json(&kept)?)?;
+        // Only once the file holds it: a mark the caller saw succeed survives a crash.
+        self.clips = kept;
+        let mut newly = Vec::new();
+        for s in self.finalised.values_mut() {
+            if !s.marked && segment_overlaps(&s.manifest, &clip) {
+                s.marked = true;
+                newly.push(s.manifest.segment_id.clone());
+            }
+        }
+        self.stats.clips_marked += 1;
+        self.refresh_stats();
+        tracing::info!(
+            start_ns,
+            end_ns,
+            reason,
+            segments = ?newly,
+            "spool: clip marked for upload first"
+        );
+        Ok(())
+    }
+
+    /// Start of the oldest segment still on disk (finalised or open); `None` for an empty spool.
+    fn oldest_start_ns(&self) -> Option<u64> {
+        let finalised = self
+            .finalised
+            .values()
+            .filter_map(|s| s.manifest.start_time.as_ref())
+            .filter_map(rr_proto::timestamp_to_nanos);
+        let open = self.open.as_ref().and_then(|o| o.stats.start_ns);
+        finalised.chain(open).min()
+    }
+
+    /// Drops the clips that can mark nothing any more; true when any went.
+    fn prune_clips(&mut self) -> bool {
+        let before = self.clips.len();
+        let oldest = self.oldest_start_ns();
+        retain_live_clips(&mut self.clips, oldest);
+        self.clips.len() != before
+    }
+
+    fn save_clips(&self) -> Result<(), SpoolError> {
+        write_atomically(&self.config.dir.join(CLIPS_FILE), &clips_json(&self.clips)?)
+    }
+
+    /// Whether `manifest`'s time range overlaps a marked clip.
+    fn is_marked(&self, manifest: &SegmentManifest) -> bool {
+        self.clips.iter().any(|c| segment_overlaps(manifest, c))
     }
 
     /// Appends a message; see [`Self::write_raw`].
@@ -714,12 +855,14 @@ impl Spooler {
         };
         let path = self.manifest_path(segment_id);
         write_atomically(&path, &manifest.encode_to_vec())?;
+        let marked = self.is_marked(&manifest);
         self.finalised.insert(
             sequence,
             SegmentEntry {
                 manifest: manifest.clone(),
                 path: summary.path.clone(),
                 acked: false,
+                marked,
             },
         );
         Ok(manifest)
@@ -788,6 +931,12 @@ impl Spooler {
         sync_dir(&self.segments_dir)?;
         self.stats.segments_evicted += 1;
         tracing::info!(segment = %id, "spool: acknowledged segment evicted for quota");
+        // The clips only it held can go; failing to say so costs a few bytes, never a mark.
+        if self.prune_clips()
+            && let Err(e) = self.save_clips()
+        {
+            tracing::warn!("spool: clips.json keeps clips of evicted segments: {e}");
+        }
         self.refresh_stats();
         Ok(())
     }
@@ -808,6 +957,7 @@ impl Spooler {
             .fold((0, 0), |(n, b), s| (n + 1, b + s.manifest.size_bytes));
         self.stats.pending_segments = count;
         self.stats.pending_bytes = bytes;
+        self.stats.pending_marked = self.pending().filter(|s| s.marked).count() as u64;
     }
 
     fn writer_options(&self) -> WriterOptions {
@@ -906,6 +1056,7 @@ impl Spooler {
                     detail: format!("not a SegmentManifest: {e}"),
                 })?;
             let acked = self.acked_dir.join(id).exists();
+            let marked = self.is_marked(&manifest);
             max_seq = max_seq.max(Some(manifest.sequence));
             self.finalised.insert(
                 manifest.sequence,
@@ -913,6 +1064,7 @@ impl Spooler {
                     path: self.segment_path(id),
                     manifest,
                     acked,
+                    marked,
                 },
             );
         }
@@ -1127,6 +1279,49 @@ fn load_state(path: &Path) -> Result<SpoolState, SpoolError> {
         }),
         Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(SpoolState::default()),
         Err(e) => Err(SpoolError::io("read", path, e)),
+    }
+}
+
+fn load_clips(path: &Path) -> Result<Vec<MarkedClip>, SpoolError> {
+    match fs::read(path) {
+        Ok(bytes) => serde_json::from_slice::<ClipsFile>(&bytes)
+            .map(|f| f.clips)
+            .map_err(|e| SpoolError::Damaged {
+                path: path.to_path_buf(),
+                detail: format!("not the spool's marked clips JSON: {e}"),
+            }),
+        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(Vec::new()),
+        Err(e) => Err(SpoolError::io("read", path, e)),
+    }
+}
+
+fn clips_json(clips: &[MarkedClip]) -> Result<Vec<u8>, SpoolError> {
+    let file = ClipsFile {
+        clips: clips.to_vec(),
+    };
+    serde_json::to_vec_pretty(&file).map_err(|e| SpoolError::Damaged {
+        path: PathBuf::from(CLIPS_FILE),
+        detail: format!("the marked clips do not serialise: {e}"),
+    })
+}
+
+/// Keeps the clips that can still mark a segment: those ending at or after `oldest_start_ns`
+/// (all of them for an empty spool: the next segment may start inside one), at most
+/// [`MAX_CLIPS`] of them, the newest.
+fn retain_live_clips(clips: &mut Vec<MarkedClip>, oldest_start_ns: Option<u64>) {
+    if let Some(oldest) = oldest_start_ns {
+        clips.retain(|c| c.end_ns >= oldest);
+    }
+    if clips.len() > MAX_CLIPS {
+        clips.drain(..clips.len() - MAX_CLIPS);
+    }
+}
+
+fn segment_overlaps(m: &SegmentManifest, clip: &MarkedClip) -> bool {
+    let ns = |t: &Option<rr_proto::Timestamp>| t.as_ref().and_then(rr_proto::timestamp_to_nanos);
+    match (ns(&m.start_time), ns(&m.end_time)) {
+        (Some(start), Some(end)) => clip.overlaps(start, end),
+        _ => false,
     }
 }
 
@@ -1599,6 +1794,172 @@ mod tests {
             "the count as saved 1 s after the start"
         );
         assert!(m.gaps[0].reason.contains("the agent stopped"));
+    }
+
+    /// Segments A (0-1 s), B (1-2 s), C (2-3 s) after `T0`: `/odom` every 250 ms, 1 s each.
+    fn three_segments(dir: &Path) -> (Spooler, Vec<String>) {
+        let cfg = SpoolConfig {
+            max_segment_duration_ns: 1_000 * MS,
+            ..config(dir)
+        };
+        let (mut spool, _) = Spooler::open(cfg).unwrap();
+        for k in 0..12u64 {
+            spool
+                .write("/odom", T0 + k * 250 * MS, &odom(k as f64))
+                .unwrap();
+        }
+        spool.finalise_open().unwrap();
+        let ids: Vec<String> = spool
+            .segments()
+            .map(|s| s.manifest.segment_id.clone())
+            .collect();
+        assert_eq!(ids.len(), 3);
+        (spool, ids)
+    }
+
+    fn marked_ids(spool: &Spooler) -> Vec<String> {
+        spool
+            .segments()
+            .filter(|s| s.marked)
+            .map(|s| s.manifest.segment_id.clone())
+            .collect()
+    }
+
+    fn clips_on_disk(dir: &Path) -> Vec<MarkedClip> {
+        load_clips(&dir.join(CLIPS_FILE)).unwrap()
+    }
+
+    #[test]
+    fn a_clip_marks_the_segments_it_overlaps_durably() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut spool, ids) = three_segments(dir.path());
+        assert!(marked_ids(&spool).is_empty());
+        spool
+            .mark_clip(T0 + 1_200 * MS, T0 + 1_400 * MS, "hazard cells differ")
+            .unwrap();
+        assert_eq!(marked_ids(&spool), vec![ids[1].clone()]);
+        assert_eq!(spool.stats().clips_marked, 1);
+        assert_eq!(spool.stats().pending_marked, 1);
+        let clip = MarkedClip {
+            start_ns: T0 + 1_200 * MS,
+            end_ns: T0 + 1_400 * MS,
+            reason: "hazard cells differ".into(),
+        };
+        assert_eq!(clips_on_disk(dir.path()), vec![clip.clone()]);
+        // `pending()` keeps its order for everyone else.
+        let pending: Vec<String> = spool
+            .pending()
+            .map(|s| s.manifest.segment_id.clone())
+            .collect();
+        assert_eq!(pending, ids);
+        // Marking the same clip again keeps one copy.
+        spool
+            .mark_clip(T0 + 1_200 * MS, T0 + 1_400 * MS, "hazard cells differ")
+            .unwrap();
+        assert_eq!(spool.clips(), std::slice::from_ref(&clip));
+        // A clip touching A's last instant (750 ms) marks A as well: the ranges are closed.
+        spool
+            .mark_clip(T0 + 750 * MS, T0 + 800 * MS, "edge")
+            .unwrap();
+        assert_eq!(marked_ids(&spool), vec![ids[0].clone(), ids[1].clone()]);
+        let cfg = spool.config().clone();
+        drop(spool);
+        let (spool, _) = Spooler::open(cfg.clone()).unwrap();
+        assert_eq!(marked_ids(&spool), vec![ids[0].clone(), ids[1].clone()]);
+        assert_eq!(spool.clips().len(), 2);
+        assert_eq!(spool.stats().pending_marked, 2);
+        // Also after a crash (the lock left behind, no destructor run).
+        spool.crash();
+        let (spool, _) = Spooler::open(cfg).unwrap();
+        assert_eq!(marked_ids(&spool), vec![ids[0].clone(), ids[1].clone()]);
+        // A clip that ends before it starts is refused, naming both ends.
+        let mut spool = spool;
+        let e = spool
+            .mark_clip(T0 + 5, T0 + 4, "x")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(&format!("{}..{}", T0 + 5, T0 + 4)), "{e}");
+        assert_eq!(spool.clips().len(), 2);
+    }
+
+    #[test]
+    fn a_clip_reaching_into_the_open_segment_marks_it_when_it_is_finalised() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut spool, ids) = three_segments(dir.path());
+        // Segment D opens at 3.0 s; the clip, 3.1-8 s, reaches past its end into E.
+        spool.write("/odom", T0 + 3_000 * MS, &odom(12.0)).unwrap();
+        spool
+            .mark_clip(T0 + 3_100 * MS, T0 + 8_000 * MS, "traversability MSE")
+            .unwrap();
+        assert!(marked_ids(&spool).is_empty(), "D is still open");
+        spool.write("/odom", T0 + 3_500 * MS, &odom(13.0)).unwrap();
+        // 4.0 s rotates D (1 s span) and opens E; F (9-10 s) is after the clip.
+        spool.write("/odom", T0 + 4_000 * MS, &odom(14.0)).unwrap();
+        spool.write("/odom", T0 + 9_000 * MS, &odom(15.0)).unwrap();
+        spool.finalise_open().unwrap();
+        let all: Vec<(String, bool)> = spool
+            .segments()
+            .map(|s| (s.manifest.segment_id.clone(), s.marked))
+            .collect();
+        assert_eq!(all.len(), 6, "{all:?}");
+        let marked: Vec<bool> = all.iter().map(|(_, m)| *m).collect();
+        assert_eq!(marked, [false, false, false, true, true, false]);
+        assert_eq!(all[0].0, ids[0]);
+        // The crash of an open segment inside a clip: salvaged and marked.
+        spool
+            .mark_clip(T0 + 20_000 * MS, T0 + 30_000 * MS, "later")
+            .unwrap();
+        // One image above the chunk size: its chunk goes to the OS at once.
+        spool
+            .write("/camera", T0 + 21_000 * MS, &image(1, 25_000))
+            .unwrap();
+        let cfg = spool.config().clone();
+        spool.crash();
+        let (spool, report) = Spooler::open(cfg).unwrap();
+        assert_eq!(report.recovered.len(), 1, "{report:?}");
+        let last = spool.segments().last().unwrap();
+        assert!(last.manifest.tags.iter().any(|t| t == RECOVERED_TAG));
+        assert!(last.marked);
+    }
+
+    #[test]
+    fn clips_that_can_mark_nothing_are_dropped_from_clips_json() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut spool, ids) = three_segments(dir.path());
+        // Ends 1 ms before A starts: no segment on disk or to come can overlap it.
+        spool
+            .mark_clip(T0 - 3_000 * MS, T0 - MS, "before everything")
+            .unwrap();
+        assert!(clips_on_disk(dir.path()).is_empty());
+        assert!(marked_ids(&spool).is_empty());
+        // Counted all the same: the agent asked for it.
+        assert_eq!(spool.stats().clips_marked, 1);
+        spool
+            .mark_clip(T0 + 100 * MS, T0 + 200 * MS, "in A")
+            .unwrap();
+        spool
+            .mark_clip(T0 + 2_100 * MS, T0 + 2_200 * MS, "in C")
+            .unwrap();
+        assert_eq!(clips_on_disk(dir.path()).len(), 2);
+        // A is acknowledged and evicted: its clip can mark nothing any more and goes; C's stays.
+        spool.ack(&ids[0]).unwrap();
+        spool.evict(0).unwrap();
+        let left: Vec<String> = clips_on_disk(dir.path())
+            .into_iter()
+            .map(|c| c.reason)
+            .collect();
+        assert_eq!(left, ["in C"]);
+        assert_eq!(marked_ids(&spool), vec![ids[2].clone()]);
+        // An empty spool keeps every clip: the next segment may start inside one.
+        let empty = tempfile::tempdir().unwrap();
+        let (mut spool, _) = Spooler::open(config(empty.path())).unwrap();
+        spool.mark_clip(T0, T0 + 10 * MS, "first").unwrap();
+        assert_eq!(clips_on_disk(empty.path()).len(), 1);
+        // A damaged clips.json stops the open with the file named.
+        drop(spool);
+        fs::write(empty.path().join(CLIPS_FILE), b"[oops").unwrap();
+        let err = Spooler::open(config(empty.path())).unwrap_err().to_string();
+        assert!(err.contains("clips.json"), "{err}");
     }
 
     #[test]

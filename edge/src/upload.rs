@@ -2,7 +2,7 @@
 //! pulls, the vehicle serves.
 //!
 //! Three queryables under `fleet/<vehicle>/spool/`: `index` (the finalised segments the hub has
-//! not acknowledged), `segment/<id>?offset=..;length=..` (raw bytes of one segment file) and
+//! not acknowledged, those holding a marked clip first), `segment/<id>?offset=..;length=..` (raw bytes of one segment file) and
 //! `ack/<id>` (the hub's [`SegmentAck`], recorded durably before the reply). Why the hub pulls:
 //! it knows what it already holds and how far a transfer got, so resuming after either side
 //! restarts is one query for the next missing offset, and a duplicate is acknowledged without
@@ -24,10 +24,11 @@ use crate::spool::{SegmentEntry, Spooler};
 use crate::transport::TransportError;
 
 /// What the spool holds for the hub, refreshed by the spool's thread whenever a segment is
-/// finalised, acknowledged or evicted.
+/// finalised, acknowledged, evicted or marked.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct UploadView {
-    /// Finalised, unacknowledged segments, oldest first.
+    /// Finalised, unacknowledged segments in upload order: those holding a marked clip
+    /// ([`SegmentEntry::marked`]) first, then the rest; oldest first within each.
     pub pending: Vec<SegmentEntry>,
     /// Acknowledged segments still on disk.
     pub acked_on_disk: u64,
@@ -38,19 +39,31 @@ pub struct UploadView {
 impl UploadView {
     /// The view of a spool as it is now.
     pub fn of(spool: &Spooler) -> Self {
+        let mut pending: Vec<SegmentEntry> = spool.pending().cloned().collect();
+        // Stable: `pending()` is oldest first, and stays so within each group. The hub fetches
+        // in this order, so a disagreement's clip reaches it before the backlog does.
+        pending.sort_by_key(|s| !s.marked);
         Self {
-            pending: spool.pending().cloned().collect(),
+            pending,
             acked_on_disk: spool.segments().filter(|s| s.acked).count() as u64,
             open_gaps: spool.unreported_gaps(),
         }
     }
 
+    /// The reply to an index query: the pending manifests in upload order and the ids of the
+    /// marked ones.
     fn index(&self, vehicle_id: &str) -> SegmentIndex {
         SegmentIndex {
             vehicle_id: vehicle_id.to_string(),
             pending: self.pending.iter().map(|s| s.manifest.clone()).collect(),
             acked_on_disk: self.acked_on_disk,
             open_gaps: self.open_gaps.clone(),
+            marked: self
+                .pending
+                .iter()
+                .filter(|s| s.marked)
+                .map(|s| s.manifest.segment_id.clone())
+                .collect(),
         }
     }
 
@@ -378,6 +391,79 @@ mod tests {
             let e = chunk_range(o, l, 1000).unwrap_err();
             assert!(e.contains(what), "{e}");
         }
+    }
+
+    const MS: u64 = 1_000_000;
+    const T0: u64 = 1_700_000_000_000_000_000;
+
+    fn ids(view: &UploadView) -> Vec<String> {
+        view.pending
+            .iter()
+            .map(|s| s.manifest.segment_id.clone())
+            .collect()
+    }
+
+    #[test]
+    fn marked_segments_are_offered_first_and_named_in_the_index() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = crate::spool::SpoolConfig {
+            max_segment_duration_ns: 1_000 * MS,
+            ..crate::spool::SpoolConfig::new(dir.path(), "veh-1", "d1")
+        };
+        let (mut spool, _) = Spooler::open(cfg.clone()).unwrap();
+        // A (0-1 s), B (1-2 s), C (2-3 s): a message every 250 ms, segments of 1 s.
+        for k in 0..12u64 {
+            let odom = rr_proto::roadrunner::v1::Odometry {
+                distance_travelled_m: k as f64,
+                ..Default::default()
+            };
+            spool.write("/odom", T0 + k * 250 * MS, &odom).unwrap();
+        }
+        spool.finalise_open().unwrap();
+        let view = UploadView::of(&spool);
+        let [a, b, c] = <[String; 3]>::try_from(ids(&view)).unwrap();
+        assert!(view.index("veh-1").marked.is_empty());
+
+        spool
+            .mark_clip(T0 + 1_200 * MS, T0 + 1_400 * MS, "hazard cells differ")
+            .unwrap();
+        let view = UploadView::of(&spool);
+        assert_eq!(ids(&view), [b.clone(), a.clone(), c.clone()]);
+        let index = view.index("veh-1");
+        assert_eq!(index.marked, std::slice::from_ref(&b));
+        let order: Vec<&str> = index
+            .pending
+            .iter()
+            .map(|m| m.segment_id.as_str())
+            .collect();
+        assert_eq!(order, [b.as_str(), a.as_str(), c.as_str()]);
+        // The same after a restart.
+        drop(spool);
+        let (mut spool, _) = Spooler::open(cfg).unwrap();
+        let view = UploadView::of(&spool);
+        assert_eq!(ids(&view), [b.clone(), a.clone(), c.clone()]);
+        assert_eq!(view.index("veh-1").marked, std::slice::from_ref(&b));
+        // Oldest first among the marked: C marked too goes after B, before A.
+        spool
+            .mark_clip(T0 + 2_500 * MS, T0 + 2_600 * MS, "traversability MSE")
+            .unwrap();
+        assert_eq!(
+            ids(&UploadView::of(&spool)),
+            [b.clone(), c.clone(), a.clone()]
+        );
+        // Acknowledged, B leaves the index and its mark with it.
+        let sha = spool
+            .segments()
+            .find(|s| s.manifest.segment_id == b)
+            .unwrap()
+            .manifest
+            .sha256
+            .clone();
+        apply_ack(&mut spool, &b, &sha).unwrap();
+        let view = UploadView::of(&spool);
+        assert_eq!(ids(&view), [c.clone(), a]);
+        assert_eq!(view.index("veh-1").marked, [c]);
+        assert_eq!(view.acked_on_disk, 1);
     }
 
     #[test]

@@ -21,7 +21,7 @@
 //! Other services of the hub (the job queue) keep their own trees in the same database
 //! ([`Catalogue::db`]).
 
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use hindsight::dataset::snapshot::{self as dsnap, RecordingEntry, Split};
@@ -106,6 +106,10 @@ pub struct SegmentRecord {
     pub dropped_messages: u64,
     /// When the hub stored it, ms since the Unix epoch.
     pub received_unix_ms: u64,
+    /// The vehicle offered it as holding a marked clip (a shadow-mode disagreement), so it was
+    /// fetched before the vehicle's other segments. Absent in records written before marks.
+    #[serde(default)]
+    pub marked: bool,
 }
 
 impl SegmentRecord {
@@ -141,6 +145,7 @@ impl SegmentRecord {
             world: tag("world"),
             dropped_messages: m.gaps.iter().map(|g| g.dropped_messages).sum(),
             received_unix_ms,
+            marked: false,
         }
     }
 }
@@ -363,7 +368,16 @@ impl Catalogue {
         let dk = key(&record.vehicle, &record.drive_id);
         let value = to_json(record);
         let result = (&self.segments, &self.vehicles, &self.drives).transaction(|(s, v, d)| {
-            if s.get(k.as_bytes())?.is_some() {
+            if let Some(old) = s.get(k.as_bytes())? {
+                // Offered again (its acknowledgement was lost) after the vehicle marked a clip
+                // in it: keep the mark, count nothing twice.
+                if record.marked
+                    && let Ok(mut old) = decode::<SegmentRecord>("segments", &k, &old)
+                    && !old.marked
+                {
+                    old.marked = true;
+                    s.insert(k.as_bytes(), to_json(&old))?;
+                }
                 return Ok(false);
             }
             s.insert(k.as_bytes(), value.as_slice())?;
@@ -559,6 +573,14 @@ impl Catalogue {
         store: &Store,
         datasets: Option<&Path>,
     ) -> Result<ReindexReport, CatalogueError> {
+        // Marks come from the vehicles' indexes, not from the stores: keep the ones recorded.
+        let marked: HashSet<Vec<u8>> = self
+            .segments
+            .iter()
+            .filter_map(Result::ok)
+            .filter(|(_, v)| serde_json::from_slice::<SegmentRecord>(v).is_ok_and(|r| r.marked))
+            .map(|(k, _)| k.to_vec())
+            .collect();
         for t in [
             &self.segments,
             &self.vehicles,
@@ -583,6 +605,7 @@ impl Catalogue {
                         .unwrap_or(0);
                     let mut record = SegmentRecord::from_manifest(&m, at);
                     record.sha256 = sha;
+                    record.marked = marked.contains(key(&vehicle, &id).as_bytes());
                     if self.record_segment(&record)? {
                         report.segments += 1;
                     }
@@ -765,6 +788,41 @@ mod tests {
         let cat = Catalogue::open(dir.path().join(CATALOGUE_DIR)).unwrap();
         assert_eq!(cat.segments().unwrap().len(), 4);
         assert_eq!(cat.segment("car-2", "d9-000000").unwrap().unwrap(), d);
+    }
+
+    #[test]
+    fn a_mark_is_kept_old_records_parse_unmarked_and_a_late_mark_counts_nothing_twice() {
+        let dir = tempfile::tempdir().unwrap();
+        let cat = Catalogue::open(dir.path().join(CATALOGUE_DIR)).unwrap();
+        // A record written before marks existed has no `marked`: it reads as unmarked.
+        let old = SegmentRecord::from_manifest(&manifest("car-1", 0, "d1", 10.0), 10);
+        let mut json: serde_json::Value = serde_json::to_value(&old).unwrap();
+        json.as_object_mut().unwrap().remove("marked");
+        let parsed: SegmentRecord = serde_json::from_value(json).unwrap();
+        assert!(!parsed.marked);
+        assert_eq!(parsed, old);
+        let marked = SegmentRecord {
+            marked: true,
+            ..SegmentRecord::from_manifest(&manifest("car-1", 1, "d1", 20.0), 20)
+        };
+        assert!(cat.record_segment(&old).unwrap());
+        assert!(cat.record_segment(&marked).unwrap());
+        assert!(cat.segment("car-1", "d1-000001").unwrap().unwrap().marked);
+        // Offered again, marked this time (its ack was lost before the vehicle marked it).
+        let again = SegmentRecord {
+            marked: true,
+            received_unix_ms: 99,
+            ..old.clone()
+        };
+        assert!(!cat.record_segment(&again).unwrap());
+        let now = cat.segment("car-1", "d1-000000").unwrap().unwrap();
+        assert!(now.marked);
+        assert_eq!(now.received_unix_ms, 10, "the first record otherwise");
+        // An unmarked offer never clears a mark.
+        assert!(!cat.record_segment(&old).unwrap());
+        assert!(cat.segment("car-1", "d1-000000").unwrap().unwrap().marked);
+        let v = cat.vehicles().unwrap();
+        assert_eq!((v[0].segments, v[0].bytes), (2, 1000 + 1001));
     }
 
     #[test]

@@ -6,8 +6,10 @@
 //!
 //! [`Ingest::run`] owns one task per online vehicle. A task polls the vehicle's index every
 //! [`IngestConfig::poll_interval_ms`] (and at once when the vehicle appears) and works through
-//! its pending segments oldest first, one at a time: the vehicle's uplink is the bottleneck, so
-//! parallel transfers from one vehicle would only interleave. When the vehicle's token goes,
+//! its pending segments in the vehicle's order (segments holding a clip the vehicle marked,
+//! such as a shadow-mode disagreement, first; then oldest first), one at a time: the vehicle's
+//! uplink is the bottleneck, so parallel transfers from one vehicle would only interleave. A
+//! marked segment's catalogue record says so ([`SegmentRecord::marked`]). When the vehicle's token goes,
 //! its task stops at the next network wait; a half-fetched `.part` stays and the next task for
 //! that vehicle (after the previous one has ended, never beside it) resumes it.
 //!
@@ -681,12 +683,17 @@ impl Worker {
         tracing::debug!(
             vehicle = %self.vehicle,
             pending = index.pending.len(),
+            marked = index.marked.len(),
             acked_on_disk = index.acked_on_disk,
             "ingest: index"
         );
+        let marked: HashSet<&str> = index.marked.iter().map(String::as_str).collect();
         for m in &index.pending {
             let subject = format!("segment {}", m.segment_id);
-            match self.segment(m).await {
+            match self
+                .segment(m, marked.contains(m.segment_id.as_str()))
+                .await
+            {
                 Ok(()) => {
                     self.quiet.remove(&subject);
                 }
@@ -718,7 +725,9 @@ impl Worker {
             .map_err(IngestError::from)
     }
 
-    async fn segment(&mut self, m: &SegmentManifest) -> Result<(), IngestError> {
+    /// Stores, catalogues and acknowledges one offered segment; `marked`: the vehicle says it
+    /// holds a marked clip.
+    async fn segment(&mut self, m: &SegmentManifest, marked: bool) -> Result<(), IngestError> {
         let vehicle = self.vehicle.clone();
         crate::manifest::validate(m, &vehicle, self.config.max_segment_bytes).map_err(
             |source| IngestError::Manifest {
@@ -775,18 +784,19 @@ impl Worker {
                 true
             }
         };
-        self.catalogue(m).await?;
+        self.catalogue(m, marked).await?;
         self.ack(m, !fetched).await
     }
 
-    /// Records the stored segment `m` in the catalogue and flushes it (a no-op for a segment
-    /// catalogued before).
-    async fn catalogue(&self, m: &SegmentManifest) -> Result<(), IngestError> {
+    /// Records the stored segment `m` in the catalogue and flushes it (for a segment catalogued
+    /// before, only a new mark is recorded).
+    async fn catalogue(&self, m: &SegmentManifest, marked: bool) -> Result<(), IngestError> {
         let Some(catalogue) = self.catalogue.clone() else {
             return Ok(());
         };
         let mut record = SegmentRecord::from_manifest(m, crate::fsutil::now_unix_ms());
         record.vehicle = self.vehicle.clone();
+        record.marked = marked;
         let added = tokio::task::spawn_blocking(move || catalogue.record_segment(&record))
             .await
             .map_err(|e| IngestError::Task(e.to_string()))?

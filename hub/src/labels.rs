@@ -549,6 +549,7 @@ mod tests {
             world: None,
             dropped_messages: 0,
             received_unix_ms: received,
+            marked: false,
         }
     }
 

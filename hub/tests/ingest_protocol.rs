@@ -1,5 +1,6 @@
 //! The hub's side of the upload protocol against an in-process vehicle: a second Zenoh session
-//! with the liveliness token and the three spool queryables, serving real MCAP segments.
+//! with the liveliness token and the three spool queryables, serving real MCAP segments (as a
+//! scripted vehicle, and as the edge's own spool and upload service for marked clips).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
@@ -10,13 +11,17 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use edge::keys::VehicleKeys;
+use hub::catalogue::{CATALOGUE_DIR, Catalogue};
 use hub::ingest::{Ingest, IngestConfig};
 use hub::store::Store;
 use prost::Message;
 use rr_proto::roadrunner::v1::{SegmentAck, SegmentIndex, SegmentManifest};
 use zenoh::Session;
 
-use common::{RunningIngest, hub_session, local_endpoint, make_segment, vehicle_session};
+use common::{
+    RunningIngest, Vehicle, hub_session, local_endpoint, make_segment, spool_small_segments,
+    vehicle_session,
+};
 
 const DEADLINE: Duration = Duration::from_secs(30);
 
@@ -60,6 +65,7 @@ async fn serve_vehicle(session: &Session, vehicle: &str, state: Arc<Mutex<Vehicl
                     pending: st.pending.iter().map(|(m, _)| m.clone()).collect(),
                     acked_on_disk: st.acks.len() as u64,
                     open_gaps: vec![],
+                    marked: vec![],
                 }
             };
             q.reply(q.key_expr().clone(), index.encode_to_vec())
@@ -468,4 +474,85 @@ async fn a_transfer_cut_off_when_the_vehicle_leaves_resumes_when_it_returns() {
     runner.stop().await;
     vehicle_session.close().await.unwrap();
     hub_session.close().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_segment_holding_a_marked_clip_is_stored_first_and_catalogued_as_marked() {
+    let _ = tracing_subscriber::fmt()
+        .with_test_writer()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .try_init();
+    let vehicle_dir = tempfile::tempdir().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    // The edge's own spool: 20 images of 100 kB, 5 to a 600 kB segment.
+    let mut spool = spool_small_segments(vehicle_dir.path(), "veh-m", 20, 1);
+    let segments: Vec<SegmentManifest> = spool.segments().map(|s| s.manifest.clone()).collect();
+    assert_eq!(segments.len(), 4);
+    let ids: Vec<&str> = segments.iter().map(|m| m.segment_id.as_str()).collect();
+    // A disagreement's clip inside the third segment, as the agent's spool thread marks it.
+    let start = rr_proto::timestamp_to_nanos(segments[2].start_time.as_ref().unwrap()).unwrap();
+    spool
+        .mark_clip(
+            start + 50_000_000,
+            start + 150_000_000,
+            "hazard cells differ",
+        )
+        .unwrap();
+
+    let endpoint = local_endpoint();
+    let hub_session = hub_session(&endpoint).await;
+    let (store, _) = Store::open(data.path()).unwrap();
+    let store = Arc::new(store);
+    let catalogue = Arc::new(Catalogue::open(data.path().join(CATALOGUE_DIR)).unwrap());
+    let config = IngestConfig {
+        hub_id: "hub-test".into(),
+        poll_interval_ms: 100,
+        query_timeout_ms: 3000,
+        ..IngestConfig::default()
+    };
+    let ingest = Ingest::new(hub_session.clone(), store.clone(), config)
+        .unwrap()
+        .with_catalogue(catalogue.clone());
+    let runner = RunningIngest::spawn(&ingest);
+    let vehicle = Vehicle::start(spool, "veh-m", &endpoint).await;
+    wait_until("every segment acknowledged", || {
+        vehicle.pending().is_empty()
+    })
+    .await;
+
+    // Stored in the vehicle's order: the marked segment, then the rest oldest first.
+    let arrived: Vec<String> = store
+        .ingest_log()
+        .unwrap()
+        .into_iter()
+        .map(|r| r.segment_id)
+        .collect();
+    assert_eq!(arrived, [ids[2], ids[0], ids[1], ids[3]]);
+    let (_, bytes, acks) = vehicle.served();
+    assert_eq!(acks, 4);
+    assert_eq!(bytes, segments.iter().map(|m| m.size_bytes).sum::<u64>());
+    let marked = |c: &Catalogue| -> Vec<(String, bool)> {
+        c.segments()
+            .unwrap()
+            .into_iter()
+            .map(|r| (r.segment_id, r.marked))
+            .collect()
+    };
+    let expected: Vec<(String, bool)> = ids
+        .iter()
+        .enumerate()
+        .map(|(k, id)| (id.to_string(), k == 2))
+        .collect();
+    assert_eq!(marked(&catalogue), expected);
+    runner.stop().await;
+    vehicle.stop().await;
+    hub_session.close().await.unwrap();
+
+    // A reindex from the store keeps the mark (the stores do not hold it, the catalogue does).
+    let report = catalogue.reindex(&store, None).unwrap();
+    assert_eq!(report.segments, 4);
+    assert_eq!(marked(&catalogue), expected);
 }
