@@ -482,6 +482,7 @@ impl Follower {
             %version,
             slot = installed.slot.name(),
             bytes = installed.bytes_fetched,
+            resumed = installed.bytes_resumed,
             "rollout: production fetched and installed"
         );
         self.load(installed.dir).await
@@ -498,6 +499,7 @@ impl Follower {
             %version,
             slot = installed.slot.name(),
             bytes = installed.bytes_fetched,
+            resumed = installed.bytes_resumed,
             "rollout: candidate installed"
         );
         self.load(installed.dir).await

@@ -576,6 +576,9 @@ pub struct VehicleView {
     pub status_age_s: Option<f64>,
     /// The last shadow report.
     pub last_shadow_report: Option<ReportSummary>,
+    /// The warnings of its last status (`model_refused: 2`, spool gaps, silent sensors).
+    #[serde(default)]
+    pub warnings: Vec<String>,
 }
 
 /// A shadow report in a line.
@@ -585,9 +588,9 @@ pub struct ReportSummary {
     pub window_end_unix_ms: Option<u64>,
     /// Distance, m.
     pub distance_m: f64,
-    /// Candidate version and MSE vs X-Racer.
+    /// Candidate version and MSE vs X-Racer, when the window measured one.
     pub candidate: Option<(String, f64)>,
-    /// Production version and MSE vs X-Racer.
+    /// Production version and MSE vs X-Racer, when the window measured one.
     pub production: Option<(String, f64)>,
     /// Frames shadowed and skipped.
     pub frames_shadowed: u64,
@@ -599,8 +602,11 @@ pub struct ReportSummary {
 
 impl ReportSummary {
     fn of(r: &ShadowReport) -> Self {
+        // A window without a measured MSE reports NaN, which JSON cannot carry (serde_json
+        // writes null, and the operator's reader would refuse the whole status).
         let side = |a: &Option<ModelAgreement>| {
             a.as_ref()
+                .filter(|a| a.traversability_mse.is_finite())
                 .map(|a| (a.model_version.clone(), a.traversability_mse))
         };
         Self {
@@ -1535,6 +1541,9 @@ impl RolloutController {
                     distance_m: status.map(|(st, _)| st.distance_m),
                     status_age_s: status.map(|(_, t)| now.saturating_sub(*t) as f64 / 1000.0),
                     last_shadow_report: report.as_ref().map(ReportSummary::of),
+                    warnings: status
+                        .map(|(st, _)| st.warnings.clone())
+                        .unwrap_or_default(),
                     vehicle: v,
                 }
             })
@@ -1725,6 +1734,31 @@ mod tests {
     use sha2::{Digest, Sha256};
 
     use super::*;
+
+    #[test]
+    fn a_report_without_a_measured_mse_still_makes_a_status_an_operator_can_read() {
+        let report = ShadowReport {
+            vehicle_id: "car-a".into(),
+            distance_m: 4.0,
+            production: Some(ModelAgreement {
+                model_version: "v1".into(),
+                traversability_mse: f64::NAN,
+                ..ModelAgreement::default()
+            }),
+            candidate: Some(ModelAgreement {
+                model_version: "v2".into(),
+                traversability_mse: 0.25,
+                ..ModelAgreement::default()
+            }),
+            ..ShadowReport::default()
+        };
+        let summary = ReportSummary::of(&report);
+        assert_eq!(summary.production, None);
+        assert_eq!(summary.candidate, Some(("v2".to_string(), 0.25)));
+        let json = serde_json::to_string(&summary).unwrap();
+        let back: ReportSummary = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, summary);
+    }
 
     /// A registered (and, when `validated`, validated) version with tiny fake weights: the
     /// registry checks only the hashes and the manifest's format here.

@@ -135,3 +135,24 @@ pub fn odometry_span_m(drive: &Path) -> Result<f64, String> {
         _ => Err(format!("{}: no /odom messages", drive.display())),
     }
 }
+
+/// `rr-edge run` (the binary at `binary`) with `config`, replaying `drive` at `speed`
+/// (`realtime` or a factor) as `drive_id` with the `cpu` X-Racer, then serving its spool for
+/// `linger_s`; logs at info without terminal colours. The caller sets stdout and stderr.
+pub fn edge_replay(
+    binary: &Path,
+    config: &Path,
+    drive: &Path,
+    (speed, drive_id, linger_s): (&str, &str, &str),
+) -> std::process::Command {
+    let mut c = std::process::Command::new(binary);
+    c.args(["run", "--config"])
+        .arg(config)
+        .arg("--replay")
+        .arg(drive)
+        .args(["--speed", speed, "--drive-id", drive_id])
+        .args(["--xracer-preset", "cpu", "--linger-s", linger_s])
+        .env("RUST_LOG", "info,zenoh=warn")
+        .env("NO_COLOR", "1");
+    c
+}

@@ -18,189 +18,31 @@
 
 mod rig;
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use rig::{Rig, run_json, run_ok, wait_for_verdict};
-use rr_tests::{record_drive, workspace_binary};
+use rig::{
+    Rig, fleet, production_of, registry_args, run_json, run_ok, set_traversability_bias,
+    start_follower, wait_alias, wait_exit, wait_for_verdict,
+};
+use rr_tests::record_drive;
 use serde_json::Value;
 
-/// `rr-fleet <args> --connect <endpoint> --json`, parsed; it must succeed.
-fn fleet(endpoint: &str, args: &[&str]) -> Value {
-    let out = Command::new(workspace_binary("rr-fleet"))
-        .args(args)
-        .args(["--connect", endpoint, "--json"])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "rr-fleet {args:?}: {}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!(
-            "rr-fleet {args:?} printed no JSON ({e}): {}",
-            String::from_utf8_lossy(&out.stdout)
-        )
-    })
-}
-
-/// Where `group`/`alias` points, from the rollout stages `rr-fleet status` shows, or None.
-fn alias_of(endpoint: &str, group: &str, alias: &str) -> Option<u64> {
-    let status = fleet(endpoint, &["status"]);
-    status["stages"]
-        .as_array()?
-        .iter()
-        .find(|s| s["group"] == group)
-        .and_then(|s| s[alias].as_u64())
-}
-
-/// Polls until `group`/`alias` is `version`; panics with `what` and the hub's log at `timeout`.
-fn wait_alias(
-    hub: &mut rig::Hub,
-    endpoint: &str,
-    (group, alias, version): (&str, &str, u64),
-    timeout: Duration,
-) {
-    let deadline = Instant::now() + timeout;
-    while Instant::now() < deadline {
-        if alias_of(endpoint, group, alias) == Some(version) {
-            return;
-        }
-        // Drains the hub's log as it goes, so the failure message has it.
-        let _ = hub.wait_for(&["\u{0}"], Duration::from_millis(500));
-    }
-    let status = Command::new(workspace_binary("rr-fleet"))
-        .args(["status", "--json", "--connect", endpoint])
-        .output()
-        .map(|o| String::from_utf8_lossy(&o.stdout).to_string())
-        .unwrap_or_default();
-    panic!(
-        "{group}/{alias} did not become v{version} within {timeout:?}; status: {status}\nhub log:\n{}",
-        hub.text()
-    );
-}
-
-/// A vehicle of phases 2 and 3: its group, the hub's key trusted, nothing spooled (so the hub
-/// cuts no second snapshot and trains nothing else while the rollout is checked).
+/// A vehicle of phases 2 and 3: follows the assignments of `group`, no linger.
 fn start_vehicle(
     rig: &Rig,
-    vehicle: &str,
-    group: &str,
-    drive: &Path,
-    trusted_key: &str,
+    vehicle_group: (&str, &str),
+    drive: &std::path::Path,
+    trusted: &str,
     run: &str,
-) -> Child {
-    let cfg = rig.path(&format!("{vehicle}-{run}.toml"));
-    std::fs::write(
-        &cfg,
-        format!(
-            "[vehicle]\nid = \"{vehicle}\"\ngroup = \"{group}\"\n[zenoh]\nconnect = [\"{}\"]\n\
-             [sensors]\nspool_exclude_prefixes = [\"/\"]\n\
-             [spool]\ndir = \"{}\"\n\
-             [model]\nslot_dir = \"{}\"\ntrusted_key = \"{trusted_key}\"\n\
-             [shadow]\nreport_every_m = 3.0\nreport_every_s = 3.0\nmax_load = 1.0\n",
-            rig.endpoint,
-            rig.path(&format!("spool-{vehicle}-{run}")).display(),
-            rig.path(&format!("models-{vehicle}")).display()
-        ),
+) -> std::process::Child {
+    start_follower(
+        (rig.dir.path(), &rig.endpoint),
+        vehicle_group,
+        drive,
+        trusted,
+        (run, 0),
     )
-    .unwrap();
-    Command::new(workspace_binary("rr-edge"))
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .arg("--replay")
-        .arg(drive)
-        .args([
-            "--speed",
-            "0.5",
-            "--drive-id",
-            &format!("drive-{vehicle}-{run}"),
-        ])
-        .args(["--xracer-preset", "cpu", "--linger-s", "0"])
-        .env("RUST_LOG", "info,zenoh=warn")
-        .stdout(Stdio::null())
-        .stderr(Stdio::from(
-            std::fs::File::create(
-                std::env::temp_dir().join(format!("rr-rollout-test-{vehicle}-{run}.log")),
-            )
-            .unwrap(),
-        ))
-        .spawn()
-        .unwrap()
-}
-
-/// The production model a vehicle reports in `rr-fleet status`.
-fn production_of(endpoint: &str, vehicle: &str) -> Option<String> {
-    let status = fleet(endpoint, &["status"]);
-    status["vehicles"]
-        .as_array()?
-        .iter()
-        .find(|v| v["vehicle"] == vehicle)
-        .and_then(|v| v["production_model"].as_str().map(String::from))
-}
-
-/// v1's artifact with the traversability head's output bias set to +20: every cell
-/// sigmoid(20) ≈ 1, the worst wheel risk, so its maps disagree with X-Racer almost everywhere.
-/// The weights' sha256 in manifest.json is updated so the artifact itself is consistent (and
-/// loads); only its predictions are bad.
-fn saturate_traversability(artifact: &Path) {
-    let weights = artifact.join("weights.safetensors");
-    let mut bytes = std::fs::read(&weights).unwrap();
-    let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let header: Value = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
-    let (name, info) = header
-        .as_object()
-        .unwrap()
-        .iter()
-        .find(|(k, _)| k.contains("traversability") && k.ends_with("head.bias"))
-        .unwrap_or_else(|| panic!("no traversability head bias in {header}"));
-    assert_eq!(info["dtype"], "F32", "{name}");
-    let [start, end] = [0, 1].map(|i| info["data_offsets"][i].as_u64().unwrap() as usize);
-    let base = 8 + header_len;
-    for chunk in bytes[base + start..base + end].chunks_mut(4) {
-        chunk.copy_from_slice(&20.0f32.to_le_bytes());
-    }
-    std::fs::write(&weights, &bytes).unwrap();
-    let sha = {
-        use sha2::Digest;
-        let d = sha2::Sha256::digest(&bytes);
-        d.iter().map(|b| format!("{b:02x}")).collect::<String>()
-    };
-    let manifest_path = artifact.join("manifest.json");
-    let mut manifest: Value =
-        serde_json::from_slice(&std::fs::read(&manifest_path).unwrap()).unwrap();
-    manifest["weights_sha256"] = Value::String(sha);
-    std::fs::write(
-        &manifest_path,
-        serde_json::to_vec_pretty(&manifest).unwrap(),
-    )
-    .unwrap();
-}
-
-fn registry_args<'a>(reg: &'a str, key: &'a str, rest: &[&'a str]) -> Vec<&'a str> {
-    let mut v = vec!["--dir", reg, "--key", key];
-    v.extend_from_slice(rest);
-    v
-}
-
-fn wait_exit(children: &mut [Child], timeout: Duration) {
-    let deadline = Instant::now() + timeout;
-    for c in children.iter_mut() {
-        loop {
-            if c.try_wait().unwrap().is_some() {
-                break;
-            }
-            if Instant::now() > deadline {
-                let _ = c.kill();
-                let _ = c.wait();
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(200));
-        }
-    }
 }
 
 #[test]
@@ -247,8 +89,8 @@ fn the_fleet_trains_shadows_promotes_and_rolls_back_a_regression() {
 
     // 2. Shadow, promote in canary, widen to default, promote there.
     let mut vehicles = vec![
-        start_vehicle(&rig, "car-a", "canary", &drives[0], &trusted, "p2"),
-        start_vehicle(&rig, "car-b", "default", &drives[1], &trusted, "p2"),
+        start_vehicle(&rig, ("car-a", "canary"), &drives[0], &trusted, "p2"),
+        start_vehicle(&rig, ("car-b", "default"), &drives[1], &trusted, "p2"),
     ];
     wait_alias(
         &mut hub,
@@ -305,7 +147,9 @@ fn the_fleet_trains_shadows_promotes_and_rolls_back_a_regression() {
             &["export", "v1", "--out", bad.to_str().unwrap()],
         ),
     );
-    saturate_traversability(&bad);
+    // The traversability head's output bias at +20: every cell sigmoid(20) ≈ 1, the worst wheel
+    // risk, so its maps disagree with X-Racer almost everywhere.
+    set_traversability_bias(&bad, 20.0);
     // v2 claims v1's snapshot, as the artifact's manifest does.
     let artifact_manifest: Value =
         serde_json::from_slice(&std::fs::read(bad.join("manifest.json")).unwrap()).unwrap();
@@ -342,7 +186,11 @@ fn the_fleet_trains_shadows_promotes_and_rolls_back_a_regression() {
 
     let mut hub = rig.start_hub();
     let mut vehicle = vec![start_vehicle(
-        &rig, "car-a", "canary", &drives[2], &trusted, "p3",
+        &rig,
+        ("car-a", "canary"),
+        &drives[2],
+        &trusted,
+        "p3",
     )];
     std::thread::sleep(Duration::from_secs(3));
     let moved = fleet(

@@ -217,9 +217,9 @@ fn run(cli: Cli) -> Result<()> {
                 return print_json(&s);
             }
             println!(
-                "| vehicle | online | group | production | candidate | spool segments | spool MB | last shadow report |"
+                "| vehicle | online | group | production | candidate | spool segments | spool MB | last shadow report | warnings |"
             );
-            println!("|---|---|---|---|---|---:|---:|---|");
+            println!("|---|---|---|---|---|---:|---:|---|---|");
             for v in &s.vehicles {
                 let report = v.last_shadow_report.as_ref().map_or_else(
                     || "-".to_string(),
@@ -237,8 +237,13 @@ fn run(cli: Cli) -> Result<()> {
                         )
                     },
                 );
+                let warnings = if v.warnings.is_empty() {
+                    "-".to_string()
+                } else {
+                    v.warnings.join("; ")
+                };
                 println!(
-                    "| {} | {} | {} | {} | {} | {} | {} | {report} |",
+                    "| {} | {} | {} | {} | {} | {} | {} | {report} | {warnings} |",
                     v.vehicle,
                     if v.online { "yes" } else { "no" },
                     opt(&v.group),

@@ -438,24 +438,16 @@ fn start_edge(
     let log = std::fs::File::create(demo.out.join(format!("logs/{vehicle}-{run}.log")))?;
     let speed = if upload { "realtime" } else { "0.5" };
     let linger = if upload { "300" } else { "0" };
-    let child = Command::new(demo.binary("rr-edge"))
-        .args(["run", "--config"])
-        .arg(&cfg)
-        .arg("--replay")
-        .arg(drive)
-        .args([
-            "--speed",
-            speed,
-            "--drive-id",
-            &format!("drive-{vehicle}-{run}"),
-        ])
-        .args(["--xracer-preset", "cpu", "--linger-s", linger])
-        .env("RUST_LOG", "info,zenoh=warn")
-        .env("NO_COLOR", "1")
-        .stdout(Stdio::null())
-        .stderr(Stdio::from(log))
-        .spawn()
-        .with_context(|| format!("starting rr-edge for {vehicle}"))?;
+    let child = rr_tests::edge_replay(
+        &demo.binary("rr-edge"),
+        &cfg,
+        drive,
+        (speed, &format!("drive-{vehicle}-{run}"), linger),
+    )
+    .stdout(Stdio::null())
+    .stderr(Stdio::from(log))
+    .spawn()
+    .with_context(|| format!("starting rr-edge for {vehicle}"))?;
     Ok(Proc {
         name: format!("rr-edge {vehicle}"),
         child,

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use prost::Message;
 use rr_proto::roadrunner::v1::SegmentManifest;
-use rr_tests::{free_port, record_drive, workspace_binary};
+use rr_tests::{edge_replay, free_port, record_drive, workspace_binary};
 use serde_json::Value;
 
 /// World seed of the training vehicle's drive.
@@ -124,22 +124,16 @@ predict_threads = 1
                     ),
                 )
                 .unwrap();
-                Command::new(workspace_binary("rr-edge"))
-                    .args(["run", "--config"])
-                    .arg(&cfg)
-                    .arg("--replay")
-                    .arg(drive)
-                    .args(["--speed", "realtime", "--drive-id", &format!("drive-{v}")])
-                    .args([
-                        "--xracer-preset",
-                        "cpu",
-                        "--linger-s",
-                        &linger_s.to_string(),
-                    ])
-                    .stdout(Stdio::null())
-                    .stderr(Stdio::null())
-                    .spawn()
-                    .unwrap()
+                edge_replay(
+                    &workspace_binary("rr-edge"),
+                    &cfg,
+                    drive,
+                    ("realtime", &format!("drive-{v}"), &linger_s.to_string()),
+                )
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap()
             })
             .collect()
     }
@@ -172,26 +166,32 @@ predict_threads = 1
 
     /// Starts `rr-hub serve` on the rig's configuration.
     pub fn start_hub(&self) -> Hub {
-        let mut child = Command::new(workspace_binary("rr-hub"))
-            .args(["serve", "--config"])
-            .arg(&self.hub_toml)
-            .env("RUST_LOG", "info,zenoh=warn")
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        let (tx, rx) = mpsc::channel();
-        let stderr = child.stderr.take().unwrap();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-                let _ = tx.send(line);
-            }
-        });
-        Hub {
-            child,
-            rx,
-            log: Vec::new(),
+        start_hub(&self.hub_toml, &[])
+    }
+}
+
+/// Starts `rr-hub serve --config <hub_toml> <extra>`, its log read as it goes.
+pub fn start_hub(hub_toml: &Path, extra: &[&str]) -> Hub {
+    let mut child = Command::new(workspace_binary("rr-hub"))
+        .args(["serve", "--config"])
+        .arg(hub_toml)
+        .args(extra)
+        .env("RUST_LOG", "info,zenoh=warn")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let (tx, rx) = mpsc::channel();
+    let stderr = child.stderr.take().unwrap();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
         }
+    });
+    Hub {
+        child,
+        rx,
+        log: Vec::new(),
     }
 }
 
@@ -310,4 +310,204 @@ pub fn run_ok(bin: &str, args: &[&str]) -> Vec<u8> {
 /// Runs a workspace binary and parses its stdout as JSON; it must succeed.
 pub fn run_json(bin: &str, args: &[&str]) -> Value {
     serde_json::from_slice(&run_ok(bin, args)).unwrap()
+}
+
+// ---------------------------------------------------------------------------------------------
+// The rollout: operators, vehicles that follow the hub's assignments, artifacts.
+
+/// `rr-fleet <args> --connect <endpoint> --json`, parsed; it must succeed.
+pub fn fleet(endpoint: &str, args: &[&str]) -> Value {
+    let mut all = args.to_vec();
+    all.extend(["--connect", endpoint, "--json"]);
+    let out = run_ok("rr-fleet", &all);
+    serde_json::from_slice(&out).unwrap_or_else(|e| {
+        panic!(
+            "rr-fleet {args:?} printed no JSON ({e}): {}",
+            String::from_utf8_lossy(&out)
+        )
+    })
+}
+
+/// The stage of `group` in `rr-fleet status --json`.
+pub fn stage_of(status: &Value, group: &str) -> Option<Value> {
+    status["stages"]
+        .as_array()?
+        .iter()
+        .find(|s| s["group"] == group)
+        .cloned()
+}
+
+/// Where `group`/`alias` points, from the rollout stages `rr-fleet status` shows, or None.
+pub fn alias_of(endpoint: &str, group: &str, alias: &str) -> Option<u64> {
+    stage_of(&fleet(endpoint, &["status"]), group).and_then(|s| s[alias].as_u64())
+}
+
+/// Polls until `group`/`alias` is `version`; panics with the status and the hub's log at
+/// `timeout`.
+pub fn wait_alias(
+    hub: &mut Hub,
+    endpoint: &str,
+    (group, alias, version): (&str, &str, u64),
+    timeout: Duration,
+) {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if alias_of(endpoint, group, alias) == Some(version) {
+            return;
+        }
+        // Drains the hub's log as it goes, so the failure message has it.
+        let _ = hub.wait_for(&["\u{0}"], Duration::from_millis(500));
+    }
+    let status = Command::new(workspace_binary("rr-fleet"))
+        .args(["status", "--json", "--connect", endpoint])
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).to_string())
+        .unwrap_or_default();
+    panic!(
+        "{group}/{alias} did not become v{version} within {timeout:?}; status: {status}\nhub log:\n{}",
+        hub.text()
+    );
+}
+
+/// What a vehicle reports in `rr-fleet status`, if it has reported.
+pub fn vehicle_of(endpoint: &str, vehicle: &str) -> Option<Value> {
+    fleet(endpoint, &["status"])["vehicles"]
+        .as_array()?
+        .iter()
+        .find(|v| v["vehicle"] == vehicle)
+        .cloned()
+}
+
+/// The production model a vehicle reports in `rr-fleet status`.
+pub fn production_of(endpoint: &str, vehicle: &str) -> Option<String> {
+    vehicle_of(endpoint, vehicle).and_then(|v| v["production_model"].as_str().map(String::from))
+}
+
+/// Polls until `vehicle` reports `version` in production; false at `timeout`.
+pub fn wait_production(endpoint: &str, vehicle: &str, version: &str, timeout: Duration) -> bool {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if production_of(endpoint, vehicle).as_deref() == Some(version) {
+            return true;
+        }
+        if Instant::now() > deadline {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(500));
+    }
+}
+
+/// The log of a vehicle started by [`start_follower`] (outside the test's directory, so that it
+/// outlives a failed test).
+pub fn follower_log(vehicle: &str, run: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("rr-rollout-test-{vehicle}-{run}.log"))
+}
+
+/// An `rr-edge run` that follows the hub's assignments for `group`, trusting `trusted_key`:
+/// replays `drive` at half speed, then lingers `linger_s`; nothing spooled (so the hub cuts no
+/// snapshot while the rollout is checked); shadow reports every 3 m or 3 s. Its model slots are
+/// `<dir>/models-<vehicle>` whatever the run, its log [`follower_log`].
+pub fn start_follower(
+    (dir, endpoint): (&Path, &str),
+    (vehicle, group): (&str, &str),
+    drive: &Path,
+    trusted_key: &str,
+    (run, linger_s): (&str, u64),
+) -> Child {
+    let cfg = dir.join(format!("{vehicle}-{run}.toml"));
+    std::fs::write(
+        &cfg,
+        format!(
+            "[vehicle]\nid = \"{vehicle}\"\ngroup = \"{group}\"\n[zenoh]\nconnect = [\"{endpoint}\"]\n\
+             [sensors]\nspool_exclude_prefixes = [\"/\"]\n\
+             [spool]\ndir = \"{}\"\n\
+             [model]\nslot_dir = \"{}\"\ntrusted_key = \"{trusted_key}\"\n\
+             [shadow]\nreport_every_m = 3.0\nreport_every_s = 3.0\nmax_load = 1.0\n",
+            dir.join(format!("spool-{vehicle}-{run}")).display(),
+            dir.join(format!("models-{vehicle}")).display()
+        ),
+    )
+    .unwrap();
+    edge_replay(
+        &workspace_binary("rr-edge"),
+        &cfg,
+        drive,
+        (
+            "0.5",
+            &format!("drive-{vehicle}-{run}"),
+            &linger_s.to_string(),
+        ),
+    )
+    .stdout(Stdio::null())
+    .stderr(Stdio::from(
+        std::fs::File::create(follower_log(vehicle, run)).unwrap(),
+    ))
+    .spawn()
+    .unwrap()
+}
+
+/// Waits for every child to exit, killing those still running at `timeout`.
+pub fn wait_exit(children: &mut [Child], timeout: Duration) {
+    let deadline = Instant::now() + timeout;
+    for c in children.iter_mut() {
+        loop {
+            if c.try_wait().unwrap().is_some() {
+                break;
+            }
+            if Instant::now() > deadline {
+                let _ = c.kill();
+                let _ = c.wait();
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+}
+
+/// `--dir <reg> --key <key> <rest>` of `rr-registry`.
+pub fn registry_args<'a>(reg: &'a str, key: &'a str, rest: &[&'a str]) -> Vec<&'a str> {
+    let mut v = vec!["--dir", reg, "--key", key];
+    v.extend_from_slice(rest);
+    v
+}
+
+/// Sets every output bias of the traversability head of the artifact in `artifact` to `value`
+/// and updates the weights' sha256 in its manifest.json, so the artifact stays consistent (and
+/// loads); only its predictions change (sigmoid(`value`) where the rest of the head is quiet).
+pub fn set_traversability_bias(artifact: &Path, value: f32) {
+    let weights = artifact.join("weights.safetensors");
+    let mut bytes = std::fs::read(&weights).unwrap();
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: Value = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
+    let (name, info) = header
+        .as_object()
+        .unwrap()
+        .iter()
+        .find(|(k, _)| k.contains("traversability") && k.ends_with("head.bias"))
+        .unwrap_or_else(|| panic!("no traversability head bias in {header}"));
+    assert_eq!(info["dtype"], "F32", "{name}");
+    let [start, end] = [0, 1].map(|i| info["data_offsets"][i].as_u64().unwrap() as usize);
+    let base = 8 + header_len;
+    for chunk in bytes[base + start..base + end].chunks_mut(4) {
+        chunk.copy_from_slice(&value.to_le_bytes());
+    }
+    std::fs::write(&weights, &bytes).unwrap();
+    let manifest_path = artifact.join("manifest.json");
+    let mut manifest: Value =
+        serde_json::from_slice(&std::fs::read(&manifest_path).unwrap()).unwrap();
+    manifest["weights_sha256"] = Value::String(sha256_hex(&bytes));
+    std::fs::write(
+        &manifest_path,
+        serde_json::to_vec_pretty(&manifest).unwrap(),
+    )
+    .unwrap();
+}
+
+/// The sha256 of `bytes` in hex.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
