@@ -517,3 +517,123 @@ async fn the_agent_follows_signed_assignments_shadows_the_candidate_and_switches
     assert_eq!(spooled, report.shadow.reports);
     assert!(reports.len() as u64 <= spooled);
 }
+
+/// Runs the agent offline (no hub) on `drive` with `spool` and the given production model and
+/// candidate (artifact directories); segments of 1 s, reports every 2 s.
+async fn run_offline(
+    dir: &Path,
+    drive: &Path,
+    (drive_id, production, candidate): (&str, &Path, Option<&Path>),
+) -> edge::agent::RunReport {
+    let config = EdgeConfig::parse(
+        &format!(
+            "[vehicle]\nid = \"{VEHICLE}\"\ngroup = \"{GROUP}\"\n[zenoh]\nconnect = []\n\
+             [spool]\ndir = \"{}\"\nsegment_seconds = 1.0\nflush_seconds = 0.25\n\
+             [model]\nslot_dir = \"{}\"\n\
+             [shadow]\nreport_every_s = 2.0\nreport_every_m = 1000.0\nclip_s = 0.3\nmax_load = 1.0\n",
+            dir.join("spool").display(),
+            dir.join("models").display(),
+        ),
+        Path::new("edge.toml"),
+    )
+    .unwrap();
+    edge::agent::run(
+        config,
+        Input::Replay {
+            path: drive.to_path_buf(),
+            speed: ReplaySpeed::Factor(0.5),
+        },
+        RunOptions {
+            drive_id: drive_id.into(),
+            xracer: xracer::XRacerConfig::preset("cpu").unwrap(),
+            model_dir: Some(production.to_path_buf()),
+            candidate_dir: candidate.map(Path::to_path_buf),
+            linger: Duration::ZERO,
+        },
+        Arc::new(AtomicBool::new(false)),
+    )
+    .await
+    .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_disagreeing_candidate_marks_clips_whose_segments_lead_the_upload() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let production = dir.join("production-artifact");
+    roadrunner::artifact::write_untrained_artifact(&production, &narrow_model(), None).unwrap();
+    // The same network with its traversability head saturated: risk ~1 in every cell, where
+    // the untrained production says ~0.5, so every shadowed frame disagrees.
+    let candidate = dir.join("candidate-artifact");
+    std::fs::create_dir_all(&candidate).unwrap();
+    for f in model_registry::ARTIFACT_FILES {
+        std::fs::copy(production.join(f), candidate.join(f)).unwrap();
+    }
+    rr_tests::set_traversability_bias(&candidate, 20.0).unwrap();
+
+    // 1. A drive with production alone: nothing to mark; its segments stay unuploaded.
+    let first = dir.join("first.mcap");
+    rr_tests::record_small_drive(&first, 24, 10.0).unwrap();
+    let r1 = run_offline(dir, &first, ("clips-1", &production, None)).await;
+    assert_eq!(r1.shadow.events, 0, "{:?}", r1.shadow);
+    assert_eq!(r1.spool.clips_marked, 0);
+    // 2. A later, shorter drive with the disagreeing candidate in shadow. (Replayed drives keep
+    // their recorded times, which start at the same instant, so this drive's clips also lie over
+    // the first drive's first seconds; its later seconds stay unmarked.)
+    let second = dir.join("second.mcap");
+    rr_tests::record_small_drive(&second, 25, 4.0).unwrap();
+    let r2 = run_offline(dir, &second, ("clips-2", &production, Some(&candidate))).await;
+    assert!(r2.shadow.frames_shadowed > 0, "{:?}", r2.shadow);
+    assert!(r2.shadow.events > 0, "{:?}", r2.shadow);
+    // Every event's clip reached the spool.
+    assert_eq!(r2.spool.clips_marked, r2.shadow.events, "{:?}", r2.spool);
+
+    let (spool, _) = edge::spool::Spooler::open(edge::spool::SpoolConfig::new(
+        dir.join("spool"),
+        VEHICLE,
+        "check",
+    ))
+    .unwrap();
+    assert_eq!(spool.clips().len() as u64, r2.shadow.events);
+    let pending = edge::upload::UploadView::of(&spool).pending;
+    let from = |e: &edge::spool::SegmentEntry, drive: &str| e.manifest.segment_id.contains(drive);
+    // Marked exactly where a clip lies over the segment's time range.
+    for e in &pending {
+        let (start, end) = (
+            rr_proto::timestamp_to_nanos(e.manifest.start_time.as_ref().unwrap()).unwrap(),
+            rr_proto::timestamp_to_nanos(e.manifest.end_time.as_ref().unwrap()).unwrap(),
+        );
+        let overlaps = spool.clips().iter().any(|c| c.overlaps(start, end));
+        assert_eq!(e.marked, overlaps, "{}", e.manifest.segment_id);
+    }
+    let marked = pending.iter().filter(|e| e.marked).count();
+    assert!(
+        pending.iter().any(|e| e.marked && from(e, "clips-2")),
+        "{pending:?}"
+    );
+    assert!(
+        pending.iter().any(|e| !e.marked && from(e, "clips-1")),
+        "{pending:?}"
+    );
+    // The marked ones are offered first...
+    assert!(pending[..marked].iter().all(|e| e.marked), "{pending:?}");
+    assert!(pending[marked..].iter().all(|e| !e.marked));
+    // ...ahead of the first drive's unmarked segments, which oldest-first would send before
+    // any of the second drive's.
+    let oldest_first: Vec<&str> = spool
+        .pending()
+        .map(|e| e.manifest.segment_id.as_str())
+        .collect();
+    let position = |id: &str| oldest_first.iter().position(|x| *x == id).unwrap();
+    let first_unmarked = pending[marked..]
+        .iter()
+        .map(|e| position(&e.manifest.segment_id))
+        .min()
+        .unwrap();
+    assert!(
+        pending[..marked]
+            .iter()
+            .any(|e| position(&e.manifest.segment_id) > first_unmarked),
+        "{oldest_first:?}"
+    );
+}

@@ -156,3 +156,60 @@ pub fn edge_replay(
         .env("NO_COLOR", "1");
     c
 }
+
+/// Sets every output bias of the traversability head of the artifact in `artifact` to `value`
+/// and updates the weights' sha256 in its `manifest.json`, so the artifact stays consistent (and
+/// loads); only its predictions change (towards sigmoid(`value`), the wheel risk of every cell).
+pub fn set_traversability_bias(artifact: &Path, value: f32) -> Result<(), String> {
+    let weights = artifact.join("weights.safetensors");
+    let mut bytes = std::fs::read(&weights).map_err(|e| format!("{}: {e}", weights.display()))?;
+    let bad = |what: &str| format!("{}: {what}", weights.display());
+    let header_len = bytes
+        .get(..8)
+        .and_then(|b| <[u8; 8]>::try_from(b).ok())
+        .map(u64::from_le_bytes)
+        .ok_or_else(|| bad("shorter than a safetensors header"))? as usize;
+    let header: serde_json::Value = bytes
+        .get(8..8 + header_len)
+        .and_then(|h| serde_json::from_slice(h).ok())
+        .ok_or_else(|| bad("its header is not JSON"))?;
+    let (name, info) = header
+        .as_object()
+        .and_then(|o| {
+            o.iter()
+                .find(|(k, _)| k.contains("traversability") && k.ends_with("head.bias"))
+        })
+        .ok_or_else(|| bad("no traversability head bias"))?;
+    if info["dtype"] != "F32" {
+        return Err(bad(&format!("{name} is {}, not F32", info["dtype"])));
+    }
+    let offset = |i: usize| info["data_offsets"][i].as_u64().map(|o| o as usize);
+    let (Some(start), Some(end)) = (offset(0), offset(1)) else {
+        return Err(bad(&format!("{name} has no data_offsets")));
+    };
+    let base = 8 + header_len;
+    let data = bytes
+        .get_mut(base + start..base + end)
+        .ok_or_else(|| bad(&format!("{name}'s data lies outside the file")))?;
+    for chunk in data.chunks_mut(4) {
+        chunk.copy_from_slice(&value.to_le_bytes());
+    }
+    std::fs::write(&weights, &bytes).map_err(|e| bad(&e.to_string()))?;
+    let manifest_path = artifact.join("manifest.json");
+    let mut manifest: serde_json::Value = std::fs::read(&manifest_path)
+        .ok()
+        .and_then(|m| serde_json::from_slice(&m).ok())
+        .ok_or_else(|| format!("{}: not a JSON manifest", manifest_path.display()))?;
+    manifest["weights_sha256"] = serde_json::Value::String(sha256_hex(&bytes));
+    let text = serde_json::to_vec_pretty(&manifest).map_err(|e| e.to_string())?;
+    std::fs::write(&manifest_path, text).map_err(|e| format!("{}: {e}", manifest_path.display()))
+}
+
+/// The sha256 of `bytes` in hex.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}

@@ -20,10 +20,10 @@ use std::time::{Duration, Instant};
 
 use rig::{
     Hub, fleet, follower_log, production_of, registry_args, run_json, run_ok,
-    set_traversability_bias, sha256_hex, stage_of, start_follower, start_hub, vehicle_of,
-    wait_alias, wait_production,
+    set_traversability_bias, stage_of, start_follower, start_hub, vehicle_of, wait_alias,
+    wait_production,
 };
-use rr_tests::{free_port, record_drive};
+use rr_tests::{free_port, record_drive, sha256_hex};
 use serde_json::Value;
 
 /// A hub with a registry and a signing key, no flywheel, and its rollout settings.

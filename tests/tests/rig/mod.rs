@@ -471,43 +471,7 @@ pub fn registry_args<'a>(reg: &'a str, key: &'a str, rest: &[&'a str]) -> Vec<&'
     v
 }
 
-/// Sets every output bias of the traversability head of the artifact in `artifact` to `value`
-/// and updates the weights' sha256 in its manifest.json, so the artifact stays consistent (and
-/// loads); only its predictions change (sigmoid(`value`) where the rest of the head is quiet).
+/// See [`rr_tests::set_traversability_bias`]; panics with its error.
 pub fn set_traversability_bias(artifact: &Path, value: f32) {
-    let weights = artifact.join("weights.safetensors");
-    let mut bytes = std::fs::read(&weights).unwrap();
-    let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let header: Value = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
-    let (name, info) = header
-        .as_object()
-        .unwrap()
-        .iter()
-        .find(|(k, _)| k.contains("traversability") && k.ends_with("head.bias"))
-        .unwrap_or_else(|| panic!("no traversability head bias in {header}"));
-    assert_eq!(info["dtype"], "F32", "{name}");
-    let [start, end] = [0, 1].map(|i| info["data_offsets"][i].as_u64().unwrap() as usize);
-    let base = 8 + header_len;
-    for chunk in bytes[base + start..base + end].chunks_mut(4) {
-        chunk.copy_from_slice(&value.to_le_bytes());
-    }
-    std::fs::write(&weights, &bytes).unwrap();
-    let manifest_path = artifact.join("manifest.json");
-    let mut manifest: Value =
-        serde_json::from_slice(&std::fs::read(&manifest_path).unwrap()).unwrap();
-    manifest["weights_sha256"] = Value::String(sha256_hex(&bytes));
-    std::fs::write(
-        &manifest_path,
-        serde_json::to_vec_pretty(&manifest).unwrap(),
-    )
-    .unwrap();
-}
-
-/// The sha256 of `bytes` in hex.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    use sha2::Digest;
-    sha2::Sha256::digest(bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
+    rr_tests::set_traversability_bias(artifact, value).unwrap();
 }
