@@ -359,17 +359,7 @@ impl FrameAssembler {
     /// The previous prediction's elevation on the grid at `pose`, normalised, unknown NaN.
     fn prior_at(&self, pose: PlanarPose, t: u64) -> Option<Vec<f32>> {
         let prev = self.prior.as_ref()?;
-        if t.saturating_sub(prev.map.timestamp_ns()) > PRIOR_MAX_AGE_NS {
-            return None;
-        }
-        let g = self.geometry(pose)?;
-        let moved = prev.map.resample(&g, Interpolation::Nearest);
-        let e = moved.layer("elevation").ok()?;
-        Some(
-            e.iter()
-                .map(|v| (v * self.elevation_scale).clamp(-1.0, 1.0))
-                .collect(),
-        )
+        prior_from(&prev.map, &self.geometry(pose)?, t, self.elevation_scale)
     }
 
     /// A prediction on the grid at `pose` as a map (`elevation` metres relative to the pose,
@@ -392,6 +382,28 @@ impl FrameAssembler {
         self.prior = Some(PriorMap { map: map.clone() });
         Ok(map)
     }
+}
+
+/// A previous prediction as the prior of the frame at `stamp_ns` (Section III-D): moved onto
+/// `geometry` (absolute heights kept by the resample), normalised by the model's elevation
+/// scale, unknown cells NaN; none when the prediction is over a second old. Production's prior
+/// (the assembler) and the shadow candidate's (its own predictions) follow this one rule.
+pub fn prior_from(
+    previous: &GridMap,
+    geometry: &GridGeometry,
+    stamp_ns: u64,
+    elevation_scale: f32,
+) -> Option<Vec<f32>> {
+    if stamp_ns.saturating_sub(previous.timestamp_ns()) > PRIOR_MAX_AGE_NS {
+        return None;
+    }
+    let moved = previous.resample(geometry, Interpolation::Nearest);
+    let e = moved.layer("elevation").ok()?;
+    Some(
+        e.iter()
+            .map(|v| (v * elevation_scale).clamp(-1.0, 1.0))
+            .collect(),
+    )
 }
 
 #[cfg(test)]

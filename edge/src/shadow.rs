@@ -745,28 +745,9 @@ fn slot_for<'a>(
         .ok_or_else(|| MetricsError::Config("no agreement window".into()))
 }
 
-/// The candidate's prior: its own previous prediction (absolute heights kept by the resample)
-/// moved onto the grid at the new pose, normalised by the model's elevation scale, unknown
-/// cells NaN, and none when the prediction is over a second old: the rule the frame assembler
-/// applies to production's prior (`frames`), on the candidate's own predictions.
-pub fn prior_from(
-    previous: &GridMap,
-    geometry: &GridGeometry,
-    stamp_ns: u64,
-    elevation_scale: f32,
-) -> Option<Vec<f32>> {
-    const PRIOR_MAX_AGE_NS: u64 = 1_000_000_000;
-    if stamp_ns.saturating_sub(previous.timestamp_ns()) > PRIOR_MAX_AGE_NS {
-        return None;
-    }
-    let moved = previous.resample(geometry, Interpolation::Nearest);
-    let e = moved.layer("elevation").ok()?;
-    Some(
-        e.iter()
-            .map(|v| (v * elevation_scale).clamp(-1.0, 1.0))
-            .collect(),
-    )
-}
+/// The candidate's prior: its own previous prediction, by the rule of production's
+/// ([`crate::frames::prior_from`]).
+pub use crate::frames::prior_from;
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
