@@ -182,7 +182,9 @@ fn latency(dir: &std::path::Path) {
     );
     println!();
     let sh = &shadowed.shadow;
-    println!("## Production with a shadow candidate on the same drive (`[shadow] max_load = 0.5`)");
+    println!(
+        "## Production with a shadow candidate on the same drive (`[shadow] max_load = 0.5`, `max_delay_ms = 0`)"
+    );
     println!();
     println!(
         "| p50 ms | p99 ms | maps | frames shadowed | skipped for a newer frame | skipped for the budget | inference production / candidate ms |"

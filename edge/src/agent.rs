@@ -25,7 +25,7 @@ use crate::config::EdgeConfig;
 use crate::frames::{AssembledFrame, AssemblyStats, FrameAssembler};
 use crate::rollout::{AssignmentStats, Follower, FollowerCounters};
 use crate::shadow::{
-    CandidateFrame, Disagreement, ModelFrame, Reference, ShadowBudget, ShadowDecision,
+    CandidateFrame, Disagreement, FramePeriod, ModelFrame, Reference, ShadowBudget, ShadowDecision,
     ShadowReporter, ShadowSettings, ShadowStats,
 };
 use crate::spool::{OpenReport, SpoolError, SpoolStats, Spooler};
@@ -865,6 +865,8 @@ struct RoadRunnerState {
     /// Disagreement clips the spool queue had no room for yet, oldest first.
     clips_to_mark: VecDeque<SpoolCommand>,
     budget: ShadowBudget,
+    /// When frames become due, for the time left before the next one.
+    frame_period: FramePeriod,
     clock: Instant,
     stage_sum: StageTimes,
     predicted: u64,
@@ -891,7 +893,8 @@ impl RoadRunnerState {
             ended: false,
             reporter: ShadowReporter::new(&ctx.vehicle_id, &ctx.shadow),
             clips_to_mark: VecDeque::new(),
-            budget: ShadowBudget::new(ctx.shadow.max_load),
+            budget: ShadowBudget::with_delay(ctx.shadow.max_load, ctx.shadow.max_delay_s),
+            frame_period: FramePeriod::default(),
             clock: Instant::now(),
             stage_sum: StageTimes::default(),
             predicted: 0,
@@ -965,6 +968,8 @@ impl RoadRunnerState {
         }
         if asm.due_stamp() != was_due {
             self.due_since = Some(arrived);
+            self.frame_period
+                .note(arrived.saturating_duration_since(self.clock).as_secs_f64());
         }
     }
 
@@ -1161,7 +1166,8 @@ impl RoadRunnerState {
                     .reject("roadrunner_frame", &format!("frame {stamp}: {e}")),
             }
         }
-        // Shadow only once production's map is out, and only if no newer frame is already due.
+        // Shadow only once production's map is out, and only if no newer frame is due already
+        // or before the candidate would be done with this one.
         let mut candidate_map: Option<(gridmap::GridMap, f64)> = None;
         let candidate_installed = self.candidate.is_some();
         if candidate_installed {
@@ -1170,9 +1176,10 @@ impl RoadRunnerState {
                 .asm
                 .as_ref()
                 .is_some_and(|(_, a)| a.due_stamp().is_some());
-            let decision = self
-                .budget
-                .decide(self.clock.elapsed().as_secs_f64(), newer_due);
+            let now_s = self.clock.elapsed().as_secs_f64();
+            let due_s = arrived.saturating_duration_since(self.clock).as_secs_f64();
+            let next_in = self.frame_period.next_in_s(due_s, now_s);
+            let decision = self.budget.decide(now_s, newer_due, next_in);
             if decision == ShadowDecision::Run {
                 candidate_map = self.run_candidate(ctx, &mut frame);
             } else {

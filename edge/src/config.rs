@@ -156,7 +156,9 @@ pub struct SensorsSection {
     /// Largest accepted sensor message, bytes (a bigger one is rejected and counted).
     #[serde(default = "default_max_message")]
     pub max_message_bytes: u64,
-    /// Topics not spooled, by prefix (e.g. the simulator's `/truth/`).
+    /// Sensor topics not spooled, by prefix (e.g. the simulator's `/truth/`). The agent's own
+    /// outputs (`/xracer/map`, `/roadrunner/map`, `/shadow/report`) are always spooled: they
+    /// are what the hub compares and audits, so `["/"]` keeps only those.
     #[serde(default)]
     pub spool_exclude_prefixes: Vec<String>,
     /// The vehicle's cameras (`/camera/<name>/image`); empty: taken from the stream.
@@ -251,6 +253,10 @@ pub struct ShadowSection {
     /// Most of the wall time the candidate's inference may take, 0 to 1 (0: never shadow).
     #[serde(default = "default_max_load")]
     pub max_load: f64,
+    /// How long a candidate inference may hold back the next production frame, ms (0: never;
+    /// the candidate runs only in the slack production leaves before the next frame).
+    #[serde(default)]
+    pub max_delay_ms: f64,
     /// A report window closes after this many metres driven ...
     #[serde(default = "default_report_m")]
     pub report_every_m: f64,
@@ -318,6 +324,7 @@ impl Default for ShadowSection {
     fn default() -> Self {
         Self {
             max_load: default_max_load(),
+            max_delay_ms: 0.0,
             report_every_m: default_report_m(),
             report_every_s: default_report_s(),
             min_reliability: default_min_reliability(),
@@ -453,6 +460,15 @@ impl EdgeConfig {
                 format!(
                     "{} must be between 0 (never shadow) and 1 (a share of the wall time)",
                     sh.max_load
+                ),
+            ));
+        }
+        if !(sh.max_delay_ms.is_finite() && (0.0..=10_000.0).contains(&sh.max_delay_ms)) {
+            return Err(invalid(
+                "shadow.max_delay_ms",
+                format!(
+                    "{} must be between 0 (never delay production) and 10000 ms",
+                    sh.max_delay_ms
                 ),
             ));
         }
@@ -624,6 +640,7 @@ slot_dir = "/tmp/models"
         assert!(e.contains("not a Zenoh endpoint"), "{e}");
         for (bad, field) in [
             ("max_load = 1.5", "shadow.max_load"),
+            ("max_delay_ms = -5", "shadow.max_delay_ms"),
             ("report_every_s = 0", "shadow.report_every_s"),
             ("band_m = 2.5", "shadow.band_m"),
             ("min_reliability = -0.1", "shadow.min_reliability"),

@@ -9,9 +9,13 @@
 //!   scored with the project's shared metrics (`hindsight::metrics`): traversability MSE,
 //!   elevation MAE, hazard precision / recall / F1 per distance band at the project's fatal risk.
 //! - **Budget ([`ShadowBudget`]):** the candidate runs on a frame only when no newer frame is
-//!   already due for production and its recent cost fits `max_load` of the wall time (a token
+//!   already due for production, none is expected before the candidate would finish (its recent
+//!   inference time against the time left until the next frame, from the frames' measured
+//!   period, [`FramePeriod`]), and its recent cost fits `max_load` of the wall time (a token
 //!   bucket: credit accrues at `max_load` seconds per second, up to one second's worth, and each
-//!   candidate inference spends its duration).
+//!   candidate inference spends its duration). Shadow thus takes the slack production leaves
+//!   and is skipped, not run late, when there is none; `[shadow] max_delay_ms` lets it hold
+//!   the next frame back by that much (default 0).
 //! - **Events ([`EventDetector`]):** a frame where candidate and production disagree strongly
 //!   (hazard cells differing, or traversability MSE between them) marks a clip of ±`clip_s`.
 //! - **Windows ([`ShadowReporter`]):** a `roadrunner.v1.ShadowReport` every `report_every_m`
@@ -38,6 +42,8 @@ const BASE_BAND_M: f64 = 1.0;
 pub struct ShadowSettings {
     /// Share of the wall time the candidate may take (0: never shadow).
     pub max_load: f64,
+    /// How long a candidate inference may hold back the next frame, s.
+    pub max_delay_s: f64,
     /// Window length by distance, metres.
     pub report_every_m: f64,
     /// Window length by sensor time, ns.
@@ -66,6 +72,7 @@ impl ShadowSettings {
         let ns = |secs: f64| (secs * 1e9) as u64;
         Self {
             max_load: s.max_load,
+            max_delay_s: s.max_delay_ms / 1e3,
             report_every_m: s.report_every_m,
             report_every_ns: ns(s.report_every_s),
             min_reliability: s.min_reliability as f32,
@@ -366,7 +373,8 @@ impl EventDetector {
 pub enum ShadowDecision {
     /// Run it.
     Run,
-    /// A newer frame is already due: production comes first.
+    /// A newer frame is already due, or would be before the candidate finished: production
+    /// comes first.
     NewerFrameDue,
     /// The recent shadow cost used up the budget.
     OverBudget,
@@ -374,18 +382,31 @@ pub enum ShadowDecision {
     Disabled,
 }
 
-/// The token bucket that bounds the candidate's share of the wall time (see the module doc).
+/// The token bucket that bounds the candidate's share of the wall time, and the slack check
+/// that keeps it from delaying the next frame (see the module doc).
 #[derive(Debug, Clone)]
 pub struct ShadowBudget {
     max_load: f64,
     credit_s: f64,
     cap_s: f64,
     last_s: Option<f64>,
+    /// Recent candidate inference time (exponential mean), s.
+    cost_s: Option<f64>,
+    /// How long the candidate may hold back the next frame, s.
+    max_delay_s: f64,
 }
 
 impl ShadowBudget {
-    /// A budget of `max_load` of the wall time, starting with a full bucket.
+    /// A budget of `max_load` of the wall time, starting with a full bucket, that never holds
+    /// the next frame back.
     pub fn new(max_load: f64) -> Self {
+        Self::with_delay(max_load, 0.0)
+    }
+
+    /// A budget of `max_load` of the wall time that may hold the next frame back by up to
+    /// `max_delay_s` (the slack production leaves is often less than one candidate inference
+    /// on a CPU).
+    pub fn with_delay(max_load: f64, max_delay_s: f64) -> Self {
         let max_load = if max_load.is_finite() {
             max_load.clamp(0.0, 1.0)
         } else {
@@ -396,20 +417,36 @@ impl ShadowBudget {
             credit_s: max_load,
             cap_s: max_load,
             last_s: None,
+            cost_s: None,
+            max_delay_s: if max_delay_s.is_finite() {
+                max_delay_s.max(0.0)
+            } else {
+                0.0
+            },
         }
     }
 
     /// Whether to run the candidate on the frame finished at `now_s` (seconds on any
-    /// monotonic clock), given whether a newer frame is already due.
-    pub fn decide(&mut self, now_s: f64, newer_frame_due: bool) -> ShadowDecision {
+    /// monotonic clock), given whether a newer frame is already due and how long until the next
+    /// one is expected (`None`: not known yet).
+    pub fn decide(
+        &mut self,
+        now_s: f64,
+        newer_frame_due: bool,
+        next_frame_in_s: Option<f64>,
+    ) -> ShadowDecision {
         if let Some(last) = self.last_s {
             let dt = (now_s - last).max(0.0);
             self.credit_s = (self.credit_s + self.max_load * dt).min(self.cap_s);
         }
         self.last_s = Some(now_s);
+        let late = matches!(
+            (self.cost_s, next_frame_in_s),
+            (Some(cost), Some(left)) if cost > left + self.max_delay_s
+        );
         if self.max_load <= 0.0 {
             ShadowDecision::Disabled
-        } else if newer_frame_due {
+        } else if newer_frame_due || late {
             ShadowDecision::NewerFrameDue
         } else if self.credit_s < 0.0 {
             ShadowDecision::OverBudget
@@ -422,12 +459,54 @@ impl ShadowBudget {
     pub fn spent(&mut self, cost_s: f64) {
         if cost_s.is_finite() && cost_s > 0.0 {
             self.credit_s -= cost_s;
+            // A quick mean: the cost changes with the machine's load, which is what matters.
+            self.cost_s = Some(self.cost_s.map_or(cost_s, |c| 0.7 * c + 0.3 * cost_s));
         }
     }
 
     /// The credit left, seconds (negative: in debt).
     pub fn credit_s(&self) -> f64 {
         self.credit_s
+    }
+}
+
+/// The period of the frames becoming due, from the last [`FramePeriod::WINDOW`] intervals:
+/// their minimum, since an interval can only be stretched (a late image, a pause), never
+/// shortened below the cameras' period.
+#[derive(Debug, Clone, Default)]
+pub struct FramePeriod {
+    last_s: Option<f64>,
+    intervals: std::collections::VecDeque<f64>,
+}
+
+impl FramePeriod {
+    /// Intervals kept.
+    pub const WINDOW: usize = 16;
+    /// Intervals longer than this are gaps in the input, not its period, s.
+    pub const MAX_PERIOD_S: f64 = 2.0;
+
+    /// A frame became due at `at_s` (seconds on any monotonic clock).
+    pub fn note(&mut self, at_s: f64) {
+        if let Some(last) = self.last_s {
+            let dt = at_s - last;
+            if dt > 0.0 && dt <= Self::MAX_PERIOD_S {
+                if self.intervals.len() == Self::WINDOW {
+                    self.intervals.pop_front();
+                }
+                self.intervals.push_back(dt);
+            }
+        }
+        self.last_s = Some(at_s);
+    }
+
+    /// The period, s, once two frames have been due.
+    pub fn period_s(&self) -> Option<f64> {
+        self.intervals.iter().copied().reduce(f64::min)
+    }
+
+    /// Seconds from `now_s` until the frame after the one due at `due_s` is expected.
+    pub fn next_in_s(&self, due_s: f64, now_s: f64) -> Option<f64> {
+        self.period_s().map(|p| due_s + p - now_s)
     }
 }
 
@@ -936,11 +1015,65 @@ mod tests {
     }
 
     #[test]
+    fn the_candidate_is_skipped_when_it_would_still_run_as_the_next_frame_comes() {
+        let mut b = ShadowBudget::new(1.0);
+        // No cost measured yet: the first run is how it is learnt.
+        assert_eq!(b.decide(0.0, false, Some(0.01)), ShadowDecision::Run);
+        b.spent(0.08);
+        // 80 ms of candidate, 10 ms left before the next frame: skipped, not run late.
+        assert_eq!(
+            b.decide(0.1, false, Some(0.01)),
+            ShadowDecision::NewerFrameDue
+        );
+        // 110 ms left (half-speed replay): it fits.
+        assert_eq!(b.decide(0.2, false, Some(0.11)), ShadowDecision::Run);
+        // The mean follows the load: four quick 20 ms runs bring 80 ms down to 34.
+        for _ in 0..4 {
+            b.spent(0.02);
+        }
+        assert_eq!(b.decide(0.3, false, Some(0.04)), ShadowDecision::Run);
+        // No period known yet: only the budget and a due frame decide.
+        assert_eq!(b.decide(0.4, false, None), ShadowDecision::Run);
+        // Allowed to hold the next frame back 50 ms: 80 ms of candidate fit 40 ms of slack.
+        let mut d = ShadowBudget::with_delay(1.0, 0.05);
+        d.spent(0.08);
+        assert_eq!(d.decide(0.1, false, Some(0.04)), ShadowDecision::Run);
+        assert_eq!(
+            d.decide(0.2, false, Some(0.02)),
+            ShadowDecision::NewerFrameDue
+        );
+    }
+
+    #[test]
+    fn the_frame_period_is_the_shortest_recent_interval_and_gaps_are_ignored() {
+        let mut p = FramePeriod::default();
+        assert_eq!(p.period_s(), None);
+        p.note(10.0);
+        assert_eq!(p.period_s(), None);
+        // 10 Hz with one late frame and a 5 s pause.
+        for t in [10.1, 10.2, 10.35, 10.4, 15.4, 15.5] {
+            p.note(t);
+        }
+        let period = p.period_s().unwrap();
+        assert!((period - 0.05).abs() < 1e-9, "{period}");
+        let mut q = FramePeriod::default();
+        for i in 0..40 {
+            q.note(f64::from(i) * 0.1);
+        }
+        let period = q.period_s().unwrap();
+        assert!((period - 0.1).abs() < 1e-9, "{period}");
+        // The frame due at 3.9 s, now 3.95 s: the next one in 50 ms.
+        let left = q.next_in_s(3.9, 3.95).unwrap();
+        assert!((left - 0.05).abs() < 1e-9, "{left}");
+        assert_eq!(q.intervals.len(), FramePeriod::WINDOW);
+    }
+
+    #[test]
     fn the_budget_skips_for_a_newer_frame_first_and_bounds_the_shadow_share() {
         let mut b = ShadowBudget::new(0.5);
         // A full bucket (0.5 s) runs the first frame; a newer frame due always skips.
-        assert_eq!(b.decide(0.0, true), ShadowDecision::NewerFrameDue);
-        assert_eq!(b.decide(0.0, false), ShadowDecision::Run);
+        assert_eq!(b.decide(0.0, true, None), ShadowDecision::NewerFrameDue);
+        assert_eq!(b.decide(0.0, false, None), ShadowDecision::Run);
         b.spent(0.8125);
         assert_eq!(b.credit_s(), -0.3125);
         // Earning 0.0625 s per 125 ms frame: in debt for 4 more frames, then it runs again.
@@ -948,7 +1081,7 @@ mod tests {
         let mut skipped = 0;
         loop {
             t += 0.125;
-            match b.decide(t, false) {
+            match b.decide(t, false, None) {
                 ShadowDecision::OverBudget => skipped += 1,
                 ShadowDecision::Run => break,
                 d => panic!("{d:?}"),
@@ -959,7 +1092,7 @@ mod tests {
         let mut b = ShadowBudget::new(0.5);
         let (mut ran, mut spent) = (0u32, 0.0);
         for i in 0..1000 {
-            if b.decide(f64::from(i) * 0.1, false) == ShadowDecision::Run {
+            if b.decide(f64::from(i) * 0.1, false, None) == ShadowDecision::Run {
                 ran += 1;
                 b.spent(0.06);
                 spent += 0.06;
@@ -968,13 +1101,13 @@ mod tests {
         let share = spent / 100.0;
         assert!((0.49..=0.51).contains(&share), "{share} ({ran} runs)");
         assert_eq!(
-            ShadowBudget::new(0.0).decide(1.0, false),
+            ShadowBudget::new(0.0).decide(1.0, false, None),
             ShadowDecision::Disabled
         );
         // An idle hour does not bank more than one second's worth.
         let mut b = ShadowBudget::new(0.2);
-        b.decide(0.0, false);
-        b.decide(3600.0, false);
+        b.decide(0.0, false, None);
+        b.decide(3600.0, false, None);
         assert!((b.credit_s() - 0.2).abs() < 1e-12);
     }
 

@@ -309,7 +309,7 @@ async fn the_agent_follows_signed_assignments_shadows_the_candidate_and_switches
             "[vehicle]\nid = \"{VEHICLE}\"\ngroup = \"{GROUP}\"\n[zenoh]\nconnect = [\"{endpoint}\"]\n\
              [spool]\ndir = \"{}\"\nquota_gib = 1.0\nsegment_mib = 64.0\n\
              [model]\nslot_dir = \"{}\"\ntrusted_key = \"{}\"\n\
-             [shadow]\nreport_every_s = 2.0\nreport_every_m = 1000.0\n",
+             [shadow]\nreport_every_s = 2.0\nreport_every_m = 1000.0\nmax_delay_ms = 300.0\n",
             spool.display(),
             slot_dir.display(),
             signing::public_key_hex(&hub_key)
@@ -530,7 +530,7 @@ async fn run_offline(
             "[vehicle]\nid = \"{VEHICLE}\"\ngroup = \"{GROUP}\"\n[zenoh]\nconnect = []\n\
              [spool]\ndir = \"{}\"\nsegment_seconds = 1.0\nflush_seconds = 0.25\n\
              [model]\nslot_dir = \"{}\"\n\
-             [shadow]\nreport_every_s = 2.0\nreport_every_m = 1000.0\nclip_s = 0.3\nmax_load = 1.0\n",
+             [shadow]\nreport_every_s = 2.0\nreport_every_m = 1000.0\nclip_s = 0.3\nmax_load = 1.0\nmax_delay_ms = 300.0\n",
             dir.join("spool").display(),
             dir.join("models").display(),
         ),

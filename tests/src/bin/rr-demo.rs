@@ -420,6 +420,9 @@ fn start_edge(
     } else {
         "spool_exclude_prefixes = [\"/\"]\n"
     };
+    // Shadow may hold a frame back 300 ms (`[shadow] max_delay_ms`, 0 in deploy/edge.toml): on
+    // two cores shared by three agents, their X-Racers and the hub, production leaves less
+    // than one candidate inference of slack, and the rollout needs shadow evidence.
     std::fs::write(
         &cfg,
         format!(
@@ -429,7 +432,7 @@ fn start_edge(
              [spool]\ndir = \"{}\"\nsegment_seconds = 6.0\nflush_seconds = 0.5\n\
              tags = [\"ecoregion=oak_savanna\", \"world=oak-savanna:{seed}\"]\n\
              [model]\nslot_dir = \"{}\"\n{trusted}\
-             [shadow]\nreport_every_m = 4.0\nreport_every_s = 4.0\nmax_load = 1.0\n",
+             [shadow]\nreport_every_m = 4.0\nreport_every_s = 4.0\nmax_load = 1.0\nmax_delay_ms = 300.0\n",
             demo.endpoint,
             demo.out.join(format!("spool-{vehicle}-{run}")).display(),
             demo.out.join(format!("models-{vehicle}")).display(),

@@ -405,7 +405,10 @@ pub fn follower_log(vehicle: &str, run: &str) -> PathBuf {
 
 /// An `rr-edge run` that follows the hub's assignments for `group`, trusting `trusted_key`:
 /// replays `drive` at half speed, then lingers `linger_s`; nothing spooled (so the hub cuts no
-/// snapshot while the rollout is checked); shadow reports every 3 m or 3 s. Its model slots are
+/// snapshot while the rollout is checked); shadow reports every 3 m or 3 s. Shadow may hold a
+/// frame back 300 ms (`[shadow] max_delay_ms`; 0 on a vehicle): on two cores shared by agents,
+/// X-Racer and the hub, production leaves less than one candidate inference of slack even at
+/// half speed, and the rollout needs shadow evidence. Its model slots are
 /// `<dir>/models-<vehicle>` whatever the run, its log [`follower_log`].
 pub fn start_follower(
     (dir, endpoint): (&Path, &str),
@@ -422,7 +425,7 @@ pub fn start_follower(
              [sensors]\nspool_exclude_prefixes = [\"/\"]\n\
              [spool]\ndir = \"{}\"\n\
              [model]\nslot_dir = \"{}\"\ntrusted_key = \"{trusted_key}\"\n\
-             [shadow]\nreport_every_m = 3.0\nreport_every_s = 3.0\nmax_load = 1.0\n",
+             [shadow]\nreport_every_m = 3.0\nreport_every_s = 3.0\nmax_load = 1.0\nmax_delay_ms = 300.0\n",
             dir.join(format!("spool-{vehicle}-{run}")).display(),
             dir.join(format!("models-{vehicle}")).display()
         ),
