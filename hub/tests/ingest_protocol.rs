@@ -153,9 +153,8 @@ async fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_hub_stores_each_segment_once_resumes_quarantines_and_refuses() {
-    // The hub's log, shown when the test fails (or with --nocapture).
+/// The hub's log, shown when a test fails (or with --nocapture).
+fn show_logs() {
     let _ = tracing_subscriber::fmt()
         .with_test_writer()
         .with_env_filter(
@@ -163,6 +162,11 @@ async fn the_hub_stores_each_segment_once_resumes_quarantines_and_refuses() {
                 .unwrap_or_else(|_| "info,zenoh=warn".into()),
         )
         .try_init();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_hub_stores_each_segment_once_resumes_quarantines_and_refuses() {
+    show_logs();
     let vehicle_dir = tempfile::tempdir().unwrap();
     let data = tempfile::tempdir().unwrap();
     // 1.2-2.2 MB segments: two or three 1 MiB chunks each.
@@ -391,13 +395,7 @@ fn size_sum(segments: &[&(SegmentManifest, PathBuf)]) -> u64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_transfer_cut_off_when_the_vehicle_leaves_resumes_when_it_returns() {
-    let _ = tracing_subscriber::fmt()
-        .with_test_writer()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,zenoh=warn".into()),
-        )
-        .try_init();
+    show_logs();
     let vehicle_dir = tempfile::tempdir().unwrap();
     let data = tempfile::tempdir().unwrap();
     // 2.5 MB: three chunks; the link dies before the second.
@@ -478,13 +476,7 @@ async fn a_transfer_cut_off_when_the_vehicle_leaves_resumes_when_it_returns() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_segment_holding_a_marked_clip_is_stored_first_and_catalogued_as_marked() {
-    let _ = tracing_subscriber::fmt()
-        .with_test_writer()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,zenoh=warn".into()),
-        )
-        .try_init();
+    show_logs();
     let vehicle_dir = tempfile::tempdir().unwrap();
     let data = tempfile::tempdir().unwrap();
     // The edge's own spool: 20 images of 100 kB, 5 to a 600 kB segment.
