@@ -843,6 +843,11 @@ impl RolloutController {
         let production = aliases.production.as_ref().map(|a| a.version);
         let cand = measured_side(&report.candidate);
         let prod = measured_side(&report.production);
+        let window = WindowReport {
+            vehicle,
+            window_end,
+            distance_m: d,
+        };
 
         let shadow = match (&aliases.candidate, cand) {
             (None, _) => Err(format!("{group} has no candidate")),
@@ -851,29 +856,22 @@ impl RolloutController {
                 "stale candidate {v}: {group}'s candidate is {}",
                 c.version
             )),
-            (Some(c), Some((_, agreement))) => {
-                let report = WindowReport {
-                    vehicle,
-                    window_end,
-                    distance_m: d,
-                };
-                self.record_window(
-                    &group,
-                    Phase::Shadow,
-                    (c.version, c.audit_seq),
-                    &report,
-                    |e| {
-                        e.production_version = production;
-                        e.candidate.add(agreement, d);
-                        if let Some((pv, pa)) = prod
-                            && Some(pv) == production
-                        {
-                            e.production.add(pa, d);
-                        }
-                        e.candidate.distance_m >= self.config.min_distance_m
-                    },
-                )?
-            }
+            (Some(c), Some((_, agreement))) => self.record_window(
+                &group,
+                Phase::Shadow,
+                (c.version, c.audit_seq),
+                &window,
+                |e| {
+                    e.production_version = production;
+                    e.candidate.add(agreement, d);
+                    if let Some((pv, pa)) = prod
+                        && Some(pv) == production
+                    {
+                        e.production.add(pa, d);
+                    }
+                    e.candidate.distance_m >= self.config.min_distance_m
+                },
+            )?,
         };
         let production_outcome = match (&aliases.production, prod) {
             (None, _) => Err(format!("{group} has no production")),
@@ -882,24 +880,17 @@ impl RolloutController {
                 "production {v} is not {group}'s production {}",
                 p.version
             )),
-            (Some(p), Some((_, agreement))) => {
-                let report = WindowReport {
-                    vehicle,
-                    window_end,
-                    distance_m: d,
-                };
-                self.record_window(
-                    &group,
-                    Phase::Production,
-                    (p.version, p.audit_seq),
-                    &report,
-                    |e| {
-                        e.production_version = Some(p.version);
-                        e.production.add(agreement, d);
-                        e.production.distance_m >= self.config.watch_distance_m
-                    },
-                )?
-            }
+            (Some(p), Some((_, agreement))) => self.record_window(
+                &group,
+                Phase::Production,
+                (p.version, p.audit_seq),
+                &window,
+                |e| {
+                    e.production_version = Some(p.version);
+                    e.production.add(agreement, d);
+                    e.production.distance_m >= self.config.watch_distance_m
+                },
+            )?,
         };
         Ok(ReportOutcome {
             shadow,

@@ -213,3 +213,12 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
         .map(|b| format!("{b:02x}"))
         .collect()
 }
+
+/// Kills `child` (SIGKILL) and reaps it if it still runs: what a process handle does when
+/// dropped, so that a failed test or an interrupted demo leaves no process holding ports and disk.
+pub fn kill_if_running(child: &mut std::process::Child) {
+    if let Ok(None) = child.try_wait() {
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+}

@@ -68,10 +68,7 @@ struct Proc {
 
 impl Drop for Proc {
     fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
+        rr_tests::kill_if_running(&mut self.child);
     }
 }
 

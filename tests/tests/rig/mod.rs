@@ -209,10 +209,7 @@ pub struct Hub {
 /// killed when dropped.
 impl Drop for Hub {
     fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
+        rr_tests::kill_if_running(&mut self.child);
     }
 }
 
