@@ -184,10 +184,10 @@ fn a_job_succeeds_with_its_progress_recorded() {
         Some(JobEvent::Started { attempt: 1, .. })
     ));
     assert!(matches!(events.last(), Some(JobEvent::Succeeded { .. })));
-    assert_eq!(rec.attempts.len(), 1);
+    let log = std::fs::read_to_string(s.log_path(&id)).unwrap();
+    assert_eq!(rec.attempts.len(), 1, "{rec:#?}\nlog:\n{log}");
     assert_eq!(rec.attempts[0].outcome, Some(Outcome::Exited { code: 0 }));
     assert_eq!(rec.attempts[0].end, Some(AttemptEnd::Finished));
-    let log = std::fs::read_to_string(s.log_path(&id)).unwrap();
     assert!(log.contains("training progress step=4 steps=4"), "{log}");
     assert!(log.contains("succeeded, artifact"), "{log}");
     // A finished job cannot be cancelled.

@@ -636,16 +636,42 @@ fn cached_features(
         problem: format!("feature cache: {e}"),
     };
     std::fs::create_dir_all(dir).map_err(io)?;
-    let tmp = dir.join(format!(".{key}.tmp"));
-    Tensor::write_safetensors(
-        &[
-            ("reduction_4", f.reduction_4.f_to_device(Device::Cpu)?),
-            ("reduction_5", f.reduction_5.f_to_device(Device::Cpu)?),
-        ],
-        &tmp,
-    )?;
-    std::fs::rename(&tmp, &path).map_err(io)?;
+    publish_cache_entry(&path, |tmp| {
+        Ok(Tensor::write_safetensors(
+            &[
+                ("reduction_4", f.reduction_4.f_to_device(Device::Cpu)?),
+                ("reduction_5", f.reduction_5.f_to_device(Device::Cpu)?),
+            ],
+            tmp,
+        )?)
+    })?;
     Ok(f)
+}
+
+/// Writes a feature cache entry through `write` into a temporary file beside `path`, then
+/// renames it into place, so readers only ever see complete entries.
+fn publish_cache_entry(
+    path: &Path,
+    write: impl FnOnce(&Path) -> Result<(), TrainError>,
+) -> Result<(), TrainError> {
+    // Jobs sharing one cache may compute the same entry at once: each writes its own temporary
+    // file, so a rename never moves (or misses) another job's half-written one.
+    static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy())
+        .unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.{}.{n}.tmp", std::process::id()));
+    let io = |e: std::io::Error| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        problem: format!("feature cache: {e}"),
+    };
+    let written = write(&tmp).and_then(|()| std::fs::rename(&tmp, path).map_err(io));
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
 }
 
 struct BatchTargets {
@@ -791,4 +817,49 @@ fn load_checkpoint(
         )));
     }
     Ok(Some(progress))
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn a_cache_entry_written_while_another_job_writes_it_too_is_published_by_both() {
+        // The second job writes and publishes the same entry while the first is between its
+        // write and its rename (two rr-train processes did so in the hub's scheduler tests).
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("abc.safetensors");
+        publish_cache_entry(&path, |tmp| {
+            std::fs::write(tmp, b"first").unwrap();
+            publish_cache_entry(&path, |tmp2| {
+                assert_ne!(tmp, tmp2);
+                std::fs::write(tmp2, b"second").unwrap();
+                Ok(())
+            })
+        })
+        .unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), b"first");
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names, vec![std::ffi::OsString::from("abc.safetensors")]);
+    }
+
+    #[test]
+    fn a_failed_cache_write_leaves_no_temporary_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("abc.safetensors");
+        let e = publish_cache_entry(&path, |tmp| {
+            std::fs::write(tmp, b"half").unwrap();
+            Err(TrainError::Checkpoint {
+                path: tmp.to_path_buf(),
+                problem: "disk full".into(),
+            })
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("disk full"), "{e}");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+    }
 }
