@@ -117,6 +117,10 @@ pub struct TrainingRecord {
     pub curve: Vec<CurvePoint>,
     /// Validation metrics (JSON from `hindsight::eval`), if scored.
     pub validation: Option<serde_json::Value>,
+    /// The weights' SHA-256 of the artifact training started from (`None`: a fresh
+    /// initialisation, as in the paper).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<String>,
 }
 
 /// `manifest.json`.
@@ -250,6 +254,7 @@ pub fn write_untrained_artifact(
             duration_s: 0.0,
             curve: Vec::new(),
             validation: None,
+            init_from: None,
         },
     };
     write_artifact(dir, &net, manifest)

@@ -11,7 +11,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use roadrunner::artifact::{
-    CameraCalibration, CurvePoint, ModelManifest, TrainingRecord, file_sha256, write_artifact,
+    ArtifactError, CameraCalibration, CurvePoint, ModelManifest, TrainingRecord, WEIGHTS_FILE,
+    file_sha256, read_manifest, write_artifact,
 };
 use roadrunner::bev_pool::BevPoolPlan;
 use roadrunner::config::{Ablation, ModelConfig};
@@ -122,6 +123,10 @@ pub struct TrainOptions {
     /// Stop after this step with a checkpoint ([`TrainError::Interrupted`]), as a preempted job
     /// would; the same command without it resumes.
     pub stop_after: Option<u64>,
+    /// Start from this artifact's weights instead of a fresh initialisation (a model of the
+    /// same config and trunk, e.g. production, trained further on a grown snapshot).
+    #[serde(default)]
+    pub init_from: Option<PathBuf>,
 }
 
 impl TrainOptions {
@@ -144,6 +149,7 @@ impl TrainOptions {
             feature_cache: None,
             progress: false,
             stop_after: None,
+            init_from: None,
         }
     }
 
@@ -246,10 +252,19 @@ pub fn train(
         .iter()
         .map(|b| format!("{b:02x}"))
         .collect();
-    let key = format!("{}|{arch}", opts.resume_key(snapshot.id()));
+    let mut key = format!("{}|{arch}", opts.resume_key(snapshot.id()));
     tch::manual_seed(opts.seed as i64);
     let mut net = RoadRunnerNet::new(&cfg, Some(&opts.trunk_weights), device)?;
     let (trunk_sha, _) = file_sha256(&opts.trunk_weights)?;
+    let init_from = match &opts.init_from {
+        Some(dir) => {
+            let sha = warm_start(&mut net, &cfg, &trunk_sha, dir)?;
+            tracing::info!(artifact = %dir.display(), weights = %sha, "starting from the artifact's weights");
+            key.push_str(&format!("|init {sha}"));
+            Some(sha)
+        }
+        None => None,
+    };
 
     let targets =
         TargetOptions::from_config(&cfg, snapshot.manifest().settings.confidence_threshold);
@@ -482,6 +497,7 @@ pub fn train(
             duration_s,
             curve: progress.curve.clone(),
             validation,
+            init_from,
         },
     };
     let manifest = write_artifact(out, &net, manifest)?;
@@ -492,6 +508,59 @@ pub fn train(
         artifact: out.to_path_buf(),
         resumed_from,
     })
+}
+
+/// Loads the weights of the artifact in `dir` into `net` (built from `cfg` with the trunk whose
+/// hash is `trunk_sha`) after checking its hash, config and trunk; returns the weights' hash.
+fn warm_start(
+    net: &mut RoadRunnerNet,
+    cfg: &ModelConfig,
+    trunk_sha: &str,
+    dir: &Path,
+) -> Result<String, TrainError> {
+    let manifest = read_manifest(dir)?;
+    let refuse = |problem: String| {
+        Err(TrainError::Options(format!(
+            "--init {}: {problem}",
+            dir.display()
+        )))
+    };
+    // The loss weighting and the trunk's freezing shape training, not the network: a model
+    // trained one way may be trained further the other.
+    let shape = |c: &ModelConfig| {
+        let mut c = c.clone();
+        c.ablation.loss_weighting = true;
+        c.ablation.frozen_trunk = true;
+        c
+    };
+    if shape(&manifest.config) != shape(cfg) {
+        return refuse(format!(
+            "the artifact's network (preset {:?}, ablation {:?}) differs from this job's (preset {:?}); start from an artifact of the same preset and network ablation, or from scratch",
+            manifest.config.preset, manifest.training.ablation, cfg.preset
+        ));
+    }
+    if manifest.trunk_weights_sha256 != trunk_sha {
+        return refuse(format!(
+            "the artifact was trained on trunk weights {}, this job uses {trunk_sha}; pass the same --trunk-weights",
+            manifest.trunk_weights_sha256
+        ));
+    }
+    let weights = dir.join(WEIGHTS_FILE);
+    let (sha, _) = file_sha256(&weights)?;
+    if sha != manifest.weights_sha256 {
+        return Err(ArtifactError::HashMismatch {
+            path: weights,
+            expected: manifest.weights_sha256,
+            actual: sha,
+        }
+        .into());
+    }
+    let tensors = Tensor::read_safetensors(&weights).map_err(|source| ArtifactError::Torch {
+        path: weights.clone(),
+        source,
+    })?;
+    net.load_variables(tensors, &weights.display().to_string())?;
+    Ok(sha)
 }
 
 /// A bar of `len` samples (hidden when `show` is false).

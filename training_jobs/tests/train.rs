@@ -176,3 +176,61 @@ fn artifacts_refuse_damage_and_mismatch() {
         .to_string();
     assert!(err.contains("shape"), "{err}");
 }
+
+#[test]
+fn a_job_started_from_an_artifact_continues_from_its_weights() {
+    let d = dataset();
+    let parent = tempfile::tempdir().unwrap();
+    let mut o = options(30);
+    o.max_lr = 3e-3;
+    let p = train(&d.root, &d.id, parent.path(), &o, Device::Cpu).unwrap();
+    let trained = p.manifest.training.curve.last().unwrap().loss;
+    // One more step from the parent's weights against one from scratch, on the same batch:
+    // the first loss (taken before the step's update) is the parent's, not a fresh network's.
+    let first_loss = |init: Option<&std::path::Path>| {
+        let out = tempfile::tempdir().unwrap();
+        let mut o = options(1);
+        o.init_from = init.map(|p| p.to_path_buf());
+        let r = train(&d.root, &d.id, out.path(), &o, Device::Cpu).unwrap();
+        (
+            r.manifest.training.curve[0].loss,
+            r.manifest.training.init_from,
+        )
+    };
+    let (warm, init) = first_loss(Some(parent.path()));
+    let (fresh, none) = first_loss(None);
+    println!("parent's last loss {trained:.4}; first loss warm {warm:.4}, fresh {fresh:.4}");
+    assert_eq!(init.as_deref(), Some(p.manifest.weights_sha256.as_str()));
+    assert_eq!(none, None);
+    assert!(warm < 0.6 * fresh, "warm {warm} vs fresh {fresh}");
+    assert!(
+        warm < 2.0 * trained,
+        "warm {warm} vs the parent's {trained}"
+    );
+
+    // Another network (LiDAR only) is refused with what to do; so is a damaged parent.
+    let other = tempfile::tempdir().unwrap();
+    let mut lo = options(1);
+    lo.ablation = "lidar-only".into();
+    train(&d.root, &d.id, other.path(), &lo, Device::Cpu).unwrap();
+    let mut o = options(1);
+    o.init_from = Some(other.path().to_path_buf());
+    let out = tempfile::tempdir().unwrap();
+    let e = train(&d.root, &d.id, out.path(), &o, Device::Cpu).unwrap_err();
+    assert!(matches!(e, TrainError::Options(_)), "{e:?}");
+    assert!(
+        e.to_string().contains("--init") && e.to_string().contains("lidar-only"),
+        "{e}"
+    );
+    let weights = parent.path().join(WEIGHTS_FILE);
+    let mut bytes = std::fs::read(&weights).unwrap();
+    let i = bytes.len() - 10;
+    bytes[i] ^= 0x01;
+    std::fs::write(&weights, &bytes).unwrap();
+    o.init_from = Some(parent.path().to_path_buf());
+    let e = train(&d.root, &d.id, out.path(), &o, Device::Cpu).unwrap_err();
+    assert!(
+        matches!(e, TrainError::Artifact(ArtifactError::HashMismatch { .. })),
+        "{e:?}"
+    );
+}

@@ -35,6 +35,10 @@ enum Command {
         /// Ablation: full, lidar-only, camera-only, no-weighting, not-frozen, common-decoder.
         #[arg(long, default_value = "full")]
         ablation: String,
+        /// Start from this artifact's weights (same preset and network) instead of a fresh
+        /// initialisation: training a model further, e.g. on a grown snapshot.
+        #[arg(long, value_name = "ARTIFACT")]
+        init: Option<PathBuf>,
         /// The artifact directory.
         #[arg(long)]
         out: PathBuf,
@@ -177,12 +181,18 @@ fn options(a: &FitArgs, ablation: &str) -> TrainOptions {
     o
 }
 
-fn fit(a: &FitArgs, ablation: &str, out: &Path) -> Result<roadrunner::ModelManifest> {
+fn fit(
+    a: &FitArgs,
+    ablation: &str,
+    init: Option<&Path>,
+    out: &Path,
+) -> Result<roadrunner::ModelManifest> {
     if let Some(t) = a.threads {
         tch::set_num_threads(t);
     }
     let dev = device(&a.device)?;
-    let opts = options(a, ablation);
+    let mut opts = options(a, ablation);
+    opts.init_from = init.map(Path::to_path_buf);
     if !opts.trunk_weights.is_file() {
         bail!(
             "trunk weights {} not found; run `make setup` (scripts/convert-efficientnet-weights) or pass --trunk-weights",
@@ -301,10 +311,11 @@ fn main() -> Result<()> {
         Command::Fit {
             common,
             ablation,
+            init,
             out,
         } => {
             Ablation::named(&ablation)?;
-            fit(&common, &ablation, &out)?;
+            fit(&common, &ablation, init.as_deref(), &out)?;
         }
         Command::Predict {
             artifact,
@@ -347,7 +358,7 @@ fn main() -> Result<()> {
                 let dir = out.join(name);
                 let mut a = common.clone();
                 a.max_val_samples = Some(0);
-                fit(&a, name, &dir)?;
+                fit(&a, name, None, &dir)?;
                 let (net, _) = load_artifact(&dir, device(&common.device)?)?;
                 let (report, n) = validate(&net, &snap, split, max_eval_samples, true)?;
                 eprintln!("scored {n} samples of split {}", split.name());
