@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use gridmap::recording::{RecordedMessage, RecordingReader};
 use prost::Message;
@@ -36,6 +36,33 @@ fn sha256(path: &Path) -> String {
         .iter()
         .map(|b| format!("{b:02x}"))
         .collect()
+}
+
+/// The open (temporary) segment file of the spool, if any.
+fn open_segment(spool: &Path) -> Option<PathBuf> {
+    std::fs::read_dir(spool.join("segments"))
+        .ok()?
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .find(|p| p.to_string_lossy().contains(".mcap.tmp-"))
+}
+
+/// How many segments the spool has finalised.
+fn finished_count(spool: &Path) -> usize {
+    std::fs::read_dir(spool.join("segments")).map_or(0, |d| {
+        d.filter_map(Result::ok)
+            .filter(|e| e.file_name().to_string_lossy().ends_with(".manifest.pb"))
+            .count()
+    })
+}
+
+fn signal(child: &std::process::Child, sig: &str) {
+    let ok = Command::new("kill")
+        .args([sig, &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill {sig} {}", child.id());
 }
 
 /// Finalised segments by sequence: (manifest, messages).
@@ -77,16 +104,37 @@ fn kill_9_while_spooling_loses_only_the_unflushed_tail() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(3500));
+    // Kill it once two segments are finished and the open one holds a complete chunk: frozen
+    // (SIGSTOP) at that moment, so the kill lands where the salvage has something to keep. (A
+    // fixed delay failed on a loaded machine: the open segment was younger than one flush.)
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        std::thread::sleep(Duration::from_millis(50));
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the agent exited ({status}) before the kill");
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no second segment with a flushed open one within 60 s"
+        );
+        let open = open_segment(&spool);
+        if finished_count(&spool) < 2 || open.is_none() {
+            continue;
+        }
+        signal(&child, "-STOP");
+        let flushed = open.is_some_and(|p| {
+            RecordingReader::recover(&p).is_ok_and(|(_, r)| r.messages_recovered > 0)
+        });
+        if flushed {
+            break;
+        }
+        signal(&child, "-CONT");
+    }
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
 
     let before = segments(&spool);
-    assert!(
-        before.len() >= 2,
-        "1 s segments after 3.5 s: {}",
-        before.len()
-    );
+    assert!(before.len() >= 2, "finished segments: {}", before.len());
     let temps: Vec<_> = std::fs::read_dir(spool.join("segments"))
         .unwrap()
         .filter(|e| {
