@@ -279,7 +279,21 @@ fn a_hub_away_for_a_whole_drive_gets_everything_when_it_returns() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_secs(6));
+    // The 4 s drive in 1 s segments is over once no segment has been open for a second (during
+    // it one always is, but for a moment between two); not a fixed delay, which a loaded
+    // machine can outrun.
+    let mut closed_since: Option<Instant> = None;
+    wait_for("the end of the drive", Duration::from_secs(60), || {
+        let open = std::fs::read_dir(spool.join("segments")).map_or(true, |d| {
+            d.filter_map(Result::ok)
+                .any(|e| e.file_name().to_string_lossy().contains(".mcap.tmp-"))
+        });
+        if open || spool_segments(&spool).len() < 3 {
+            closed_since = None;
+            return false;
+        }
+        closed_since.get_or_insert_with(Instant::now).elapsed() > Duration::from_secs(1)
+    });
     let held = spool_segments(&spool);
     assert!(held.len() >= 3, "segments after the drive: {}", held.len());
     assert!(held.values().all(|(_, acked)| !acked));
