@@ -214,6 +214,16 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
         .collect()
 }
 
+/// Sends `sig` (as `kill` takes it: `-STOP`, `-CONT`, `-TERM`) to `child`; panics when `kill`
+/// fails, since a test that cannot signal its process cannot go on.
+pub fn signal(child: &std::process::Child, sig: &str) {
+    let ok = std::process::Command::new("kill")
+        .args([sig, &child.id().to_string()])
+        .status()
+        .is_ok_and(|s| s.success());
+    assert!(ok, "kill {sig} {} failed", child.id());
+}
+
 /// Kills `child` (SIGKILL) and reaps it if it still runs: what a process handle does when
 /// dropped, so that a failed test or an interrupted demo leaves no process holding ports and disk.
 pub fn kill_if_running(child: &mut std::process::Child) {

@@ -170,11 +170,7 @@ fn bad_sensor_messages_and_an_unusable_spool_are_counted_and_the_maps_keep_comin
         }
     }
     std::thread::sleep(Duration::from_millis(1500));
-    let status = Command::new("kill")
-        .args(["-TERM", &agent.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(status.success());
+    rr_tests::signal(&agent, "-TERM");
     let out = agent.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout).to_string();
     let stderr = String::from_utf8_lossy(&out.stderr).to_string();

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use gridmap::recording::{RecordedMessage, RecordingReader};
 use prost::Message;
 use rr_proto::roadrunner::v1::SegmentManifest;
-use rr_tests::workspace_binary;
+use rr_tests::{signal, workspace_binary};
 use sha2::{Digest, Sha256};
 
 fn write_config(dir: &Path) -> PathBuf {
@@ -54,15 +54,6 @@ fn finished_count(spool: &Path) -> usize {
             .filter(|e| e.file_name().to_string_lossy().ends_with(".manifest.pb"))
             .count()
     })
-}
-
-fn signal(child: &std::process::Child, sig: &str) {
-    let ok = Command::new("kill")
-        .args([sig, &child.id().to_string()])
-        .status()
-        .unwrap()
-        .success();
-    assert!(ok, "kill {sig} {}", child.id());
 }
 
 /// Finalised segments by sequence: (manifest, messages).

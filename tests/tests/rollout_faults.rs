@@ -15,7 +15,7 @@
 mod rig;
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
 use rig::{
@@ -23,7 +23,7 @@ use rig::{
     set_traversability_bias, stage_of, start_follower, start_hub, vehicle_of, wait_alias,
     wait_production,
 };
-use rr_tests::{free_port, record_drive, sha256_hex};
+use rr_tests::{free_port, record_drive, sha256_hex, signal};
 use serde_json::Value;
 
 /// A hub with a registry and a signing key, no flywheel, and its rollout settings.
@@ -209,16 +209,6 @@ fn field(line: &str, name: &str) -> u64 {
         .unwrap()
         .parse()
         .unwrap_or_else(|e| panic!("{marker} in {line}: {e}"))
-}
-
-fn signal(child: &Child, sig: &str) {
-    assert!(
-        Command::new("kill")
-            .args([sig, &child.id().to_string()])
-            .status()
-            .unwrap()
-            .success()
-    );
 }
 
 #[test]

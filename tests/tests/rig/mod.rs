@@ -243,15 +243,15 @@ impl Hub {
 
     /// SIGINT, and the exit status must be success.
     pub fn stop(mut self) {
-        assert!(
-            Command::new("kill")
-                .args(["-INT", &self.child.id().to_string()])
-                .status()
-                .unwrap()
-                .success()
-        );
+        rr_tests::signal(&self.child, "-INT");
         let status = self.child.wait().unwrap();
-        assert!(status.success(), "rr-hub exited with {status}");
+        // The rest of its output, up to the pipe's close, for the message below.
+        let _ = self.wait_for(&[], Duration::from_secs(5));
+        assert!(
+            status.success(),
+            "rr-hub exited with {status}; its log:\n{}",
+            self.text()
+        );
     }
 
     /// The log so far, for failure messages.
