@@ -205,27 +205,50 @@ pub fn init_logging() {
         .init();
 }
 
-/// Resolves on SIGINT or SIGTERM (Ctrl-C only where there is no SIGTERM): how the agent and
-/// the hub learn that systemd, Kubernetes or an operator wants them to stop cleanly.
-pub async fn termination_signal() {
+/// SIGINT and SIGTERM, caught from the moment [`TerminationSignal::install`] returns: how the
+/// agent and the hub learn that systemd, Kubernetes or an operator wants them to stop cleanly.
+/// Installed before the process starts its work, so a signal that comes early (a test that
+/// stops a hub as soon as it logs) stops it cleanly instead of killing it with the default
+/// disposition.
+pub struct TerminationSignal {
     #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {}
-                    _ = term.recv() => {}
-                }
-            }
-            Err(_) => {
-                let _ = tokio::signal::ctrl_c().await;
-            }
+    interrupt: tokio::signal::unix::Signal,
+    #[cfg(unix)]
+    terminate: tokio::signal::unix::Signal,
+}
+
+impl TerminationSignal {
+    /// Installs the handlers; must run inside a Tokio runtime (`Runtime::enter` or async code).
+    pub fn install() -> std::io::Result<Self> {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{SignalKind, signal};
+            Ok(TerminationSignal {
+                interrupt: signal(SignalKind::interrupt())?,
+                terminate: signal(SignalKind::terminate())?,
+            })
+        }
+        #[cfg(not(unix))]
+        {
+            Ok(TerminationSignal {})
         }
     }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
+
+    /// Resolves on the first SIGINT or SIGTERM since [`Self::install`] (Ctrl-C where there are
+    /// no Unix signals).
+    pub async fn recv(mut self) {
+        #[cfg(unix)]
+        {
+            tokio::select! {
+                _ = self.interrupt.recv() => {}
+                _ = self.terminate.recv() => {}
+            }
+        }
+        #[cfg(not(unix))]
+        {
+            let _ = &mut self;
+            let _ = tokio::signal::ctrl_c().await;
+        }
     }
 }
 
@@ -233,6 +256,30 @@ pub async fn termination_signal() {
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
+
+    #[cfg(unix)]
+    #[test]
+    fn a_signal_sent_right_after_install_is_caught_not_fatal() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let signals = {
+            let _in = rt.enter();
+            TerminationSignal::install().unwrap()
+        };
+        // Sent before anything awaits the handler: without the handlers installed at once this
+        // SIGTERM would end the test process.
+        let sent = std::process::Command::new("kill")
+            .args(["-TERM", &std::process::id().to_string()])
+            .status()
+            .unwrap();
+        assert!(sent.success());
+        let caught = rt.block_on(async {
+            tokio::time::timeout(std::time::Duration::from_secs(10), signals.recv()).await
+        });
+        assert!(caught.is_ok(), "no SIGTERM within 10 s");
+    }
 
     #[test]
     fn the_zenoh_configuration_carries_the_sections_settings() {

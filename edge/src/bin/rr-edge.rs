@@ -309,10 +309,14 @@ fn run_agent(
         .build()
         .context("start the async runtime")?;
     let stop = Arc::new(AtomicBool::new(false));
+    let signals = {
+        let _in_runtime = runtime.enter();
+        edge::transport::TerminationSignal::install().context("catch SIGINT and SIGTERM")?
+    };
     let report = runtime.block_on(async {
         let s = stop.clone();
         tokio::spawn(async move {
-            edge::transport::termination_signal().await;
+            signals.recv().await;
             tracing::info!("stopping: finishing the open segment");
             s.store(true, Ordering::Relaxed);
         });

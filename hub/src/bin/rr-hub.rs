@@ -199,6 +199,17 @@ fn default_hub_id() -> String {
 fn serve(config: HubConfig) -> Result<()> {
     config.validate().context("rr-hub serve")?;
     let zenoh_config = config.zenoh_config().context("rr-hub serve")?;
+    // Multi-thread: zenoh's blocking calls panic inside a current-thread runtime.
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("start the async runtime")?;
+    // Before any work: a stop asked for while the store opens is a clean stop too.
+    let signals = {
+        let _in_runtime = runtime.enter();
+        edge::transport::TerminationSignal::install().context("catch SIGINT and SIGTERM")?
+    };
     let (store, report) = Store::open(&config.data_dir)
         .with_context(|| format!("--data {}", config.data_dir.display()))?;
     tracing::info!(
@@ -255,12 +266,6 @@ fn serve(config: HubConfig) -> Result<()> {
         Some(t) => Some(t.context("start the flywheel thread")?),
         None => None,
     };
-    // Multi-thread: zenoh's blocking calls panic inside a current-thread runtime.
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .context("start the async runtime")?;
     let result = runtime.block_on(async {
         let session = zenoh::open(zenoh_config).await.map_err(|e| {
             anyhow::anyhow!(
@@ -288,7 +293,7 @@ fn serve(config: HubConfig) -> Result<()> {
             .with_catalogue(catalogue.clone());
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
-            edge::transport::termination_signal().await;
+            signals.recv().await;
             tracing::info!("stopping: finishing the current steps");
             let _ = stop_tx.send(true);
         });
