@@ -28,6 +28,16 @@ pub fn workspace_binary(name: &str) -> PathBuf {
     bin
 }
 
+/// The open segment of an edge spool (`<spool>/segments/<id>.mcap.tmp-*`, the recording
+/// writer's temporary name until the segment is finished), if one is open.
+pub fn open_spool_segment(spool: &Path) -> Option<PathBuf> {
+    std::fs::read_dir(spool.join("segments"))
+        .ok()?
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .find(|p| p.to_string_lossy().contains(".mcap.tmp-"))
+}
+
 /// A TCP port on 127.0.0.1 that was free a moment ago.
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use gridmap::recording::{RecordedMessage, RecordingReader};
 use prost::Message;
 use rr_proto::roadrunner::v1::SegmentManifest;
-use rr_tests::{signal, workspace_binary};
+use rr_tests::{open_spool_segment, signal, workspace_binary};
 use sha2::{Digest, Sha256};
 
 fn write_config(dir: &Path) -> PathBuf {
@@ -36,15 +36,6 @@ fn sha256(path: &Path) -> String {
         .iter()
         .map(|b| format!("{b:02x}"))
         .collect()
-}
-
-/// The open (temporary) segment file of the spool, if any.
-fn open_segment(spool: &Path) -> Option<PathBuf> {
-    std::fs::read_dir(spool.join("segments"))
-        .ok()?
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .find(|p| p.to_string_lossy().contains(".mcap.tmp-"))
 }
 
 /// How many segments the spool has finalised.
@@ -108,7 +99,7 @@ fn kill_9_while_spooling_loses_only_the_unflushed_tail() {
             Instant::now() < deadline,
             "no second segment with a flushed open one within 60 s"
         );
-        let open = open_segment(&spool);
+        let open = open_spool_segment(&spool);
         if finished_count(&spool) < 2 || open.is_none() {
             continue;
         }

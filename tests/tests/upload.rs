@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use prost::Message;
 use rr_proto::roadrunner::v1::SegmentManifest;
-use rr_tests::{free_port, workspace_binary};
+use rr_tests::{free_port, open_spool_segment, workspace_binary};
 use serde_json::Value;
 
 struct Rig {
@@ -284,11 +284,7 @@ fn a_hub_away_for_a_whole_drive_gets_everything_when_it_returns() {
     // machine can outrun.
     let mut closed_since: Option<Instant> = None;
     wait_for("the end of the drive", Duration::from_secs(60), || {
-        let open = std::fs::read_dir(spool.join("segments")).map_or(true, |d| {
-            d.filter_map(Result::ok)
-                .any(|e| e.file_name().to_string_lossy().contains(".mcap.tmp-"))
-        });
-        if open || spool_segments(&spool).len() < 3 {
+        if open_spool_segment(&spool).is_some() || spool_segments(&spool).len() < 3 {
             closed_since = None;
             return false;
         }
