@@ -562,14 +562,18 @@ async fn a_disagreeing_candidate_marks_clips_whose_segments_lead_the_upload() {
     let dir = tmp.path();
     let production = dir.join("production-artifact");
     roadrunner::artifact::write_untrained_artifact(&production, &narrow_model(), None).unwrap();
-    // The same network with its traversability head saturated: risk ~1 in every cell, where
-    // the untrained production says ~0.5, so every shadowed frame disagrees.
+    // Both traversability heads made constant: production risk sigmoid(−20) ≈ 0 in every cell,
+    // the candidate (the same network otherwise) sigmoid(20) ≈ 1, so every shadowed frame
+    // disagrees in every cell. An untrained head cannot be relied on for either side: its
+    // logits spread over tens, and draws in CI left the candidate (with a +20 bias alone)
+    // below the hazard threshold, or production above it, on every frame.
+    rr_tests::set_traversability_constant(&production, -20.0).unwrap();
     let candidate = dir.join("candidate-artifact");
     std::fs::create_dir_all(&candidate).unwrap();
     for f in model_registry::ARTIFACT_FILES {
         std::fs::copy(production.join(f), candidate.join(f)).unwrap();
     }
-    rr_tests::set_traversability_bias(&candidate, 20.0).unwrap();
+    rr_tests::set_traversability_constant(&candidate, 20.0).unwrap();
 
     // 1. A drive with production alone: nothing to mark; its segments stay unuploaded.
     let first = dir.join("first.mcap");

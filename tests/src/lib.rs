@@ -169,8 +169,23 @@ pub fn edge_replay(
 
 /// Sets every output bias of the traversability head of the artifact in `artifact` to `value`
 /// and updates the weights' sha256 in its `manifest.json`, so the artifact stays consistent (and
-/// loads); only its predictions change (towards sigmoid(`value`), the wheel risk of every cell).
+/// loads); only its predictions move (each cell's logit by the change of the bias).
 pub fn set_traversability_bias(artifact: &Path, value: f32) -> Result<(), String> {
+    edit_traversability_head(artifact, None, value)
+}
+
+/// Makes the traversability head of the artifact in `artifact` predict sigmoid(`logit`) in
+/// every cell whatever its input: the head's weights become 0 and its bias `logit`. A bias alone
+/// does not do that for an untrained network, whose head inputs are large and random (its logits
+/// spread over tens), so a bias of +20 left most cells of some draws far below the hazard
+/// threshold.
+pub fn set_traversability_constant(artifact: &Path, logit: f32) -> Result<(), String> {
+    edit_traversability_head(artifact, Some(0.0), logit)
+}
+
+/// Fills the traversability head's weight tensor with `weight` (when given) and its bias with
+/// `bias`, then records the new weights' sha256 in the manifest.
+fn edit_traversability_head(artifact: &Path, weight: Option<f32>, bias: f32) -> Result<(), String> {
     let weights = artifact.join("weights.safetensors");
     let mut bytes = std::fs::read(&weights).map_err(|e| format!("{}: {e}", weights.display()))?;
     let bad = |what: &str| format!("{}: {what}", weights.display());
@@ -183,26 +198,32 @@ pub fn set_traversability_bias(artifact: &Path, value: f32) -> Result<(), String
         .get(8..8 + header_len)
         .and_then(|h| serde_json::from_slice(h).ok())
         .ok_or_else(|| bad("its header is not JSON"))?;
-    let (name, info) = header
+    let tensors = header
         .as_object()
-        .and_then(|o| {
-            o.iter()
-                .find(|(k, _)| k.contains("traversability") && k.ends_with("head.bias"))
-        })
-        .ok_or_else(|| bad("no traversability head bias"))?;
-    if info["dtype"] != "F32" {
-        return Err(bad(&format!("{name} is {}, not F32", info["dtype"])));
+        .ok_or_else(|| bad("its header is not a JSON object"))?;
+    let mut edits = vec![("head.bias", bias)];
+    if let Some(w) = weight {
+        edits.push(("head.weight", w));
     }
-    let offset = |i: usize| info["data_offsets"][i].as_u64().map(|o| o as usize);
-    let (Some(start), Some(end)) = (offset(0), offset(1)) else {
-        return Err(bad(&format!("{name} has no data_offsets")));
-    };
     let base = 8 + header_len;
-    let data = bytes
-        .get_mut(base + start..base + end)
-        .ok_or_else(|| bad(&format!("{name}'s data lies outside the file")))?;
-    for chunk in data.chunks_mut(4) {
-        chunk.copy_from_slice(&value.to_le_bytes());
+    for (suffix, value) in edits {
+        let (name, info) = tensors
+            .iter()
+            .find(|(k, _)| k.contains("traversability") && k.ends_with(suffix))
+            .ok_or_else(|| bad(&format!("no traversability {suffix}")))?;
+        if info["dtype"] != "F32" {
+            return Err(bad(&format!("{name} is {}, not F32", info["dtype"])));
+        }
+        let offset = |i: usize| info["data_offsets"][i].as_u64().map(|o| o as usize);
+        let (Some(start), Some(end)) = (offset(0), offset(1)) else {
+            return Err(bad(&format!("{name} has no data_offsets")));
+        };
+        let data = bytes
+            .get_mut(base + start..base + end)
+            .ok_or_else(|| bad(&format!("{name}'s data lies outside the file")))?;
+        for chunk in data.chunks_mut(4) {
+            chunk.copy_from_slice(&value.to_le_bytes());
+        }
     }
     std::fs::write(&weights, &bytes).map_err(|e| bad(&e.to_string()))?;
     let manifest_path = artifact.join("manifest.json");

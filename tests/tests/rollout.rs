@@ -22,7 +22,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use rig::{
-    Rig, fleet, production_of, registry_args, run_json, run_ok, set_traversability_bias,
+    Rig, fleet, production_of, registry_args, run_json, run_ok, set_traversability_constant,
     start_follower, wait_alias, wait_exit, wait_for_verdict,
 };
 use rr_tests::record_drive;
@@ -147,9 +147,10 @@ fn the_fleet_trains_shadows_promotes_and_rolls_back_a_regression() {
             &["export", "v1", "--out", bad.to_str().unwrap()],
         ),
     );
-    // The traversability head's output bias at +20: every cell sigmoid(20) ≈ 1, the worst wheel
-    // risk, so its maps disagree with X-Racer almost everywhere.
-    set_traversability_bias(&bad, 20.0);
+    // The traversability head made constant at +20: every cell sigmoid(20) ≈ 1, the worst wheel
+    // risk, so its maps disagree with X-Racer almost everywhere (a bias alone leaves the
+    // trained head's input-dependent logits in play).
+    set_traversability_constant(&bad, 20.0);
     // v2 claims v1's snapshot, as the artifact's manifest does.
     let artifact_manifest: Value =
         serde_json::from_slice(&std::fs::read(bad.join("manifest.json")).unwrap()).unwrap();

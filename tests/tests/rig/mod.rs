@@ -475,3 +475,8 @@ pub fn registry_args<'a>(reg: &'a str, key: &'a str, rest: &[&'a str]) -> Vec<&'
 pub fn set_traversability_bias(artifact: &Path, value: f32) {
     rr_tests::set_traversability_bias(artifact, value).unwrap();
 }
+
+/// See [`rr_tests::set_traversability_constant`]; panics with its error.
+pub fn set_traversability_constant(artifact: &Path, logit: f32) {
+    rr_tests::set_traversability_constant(artifact, logit).unwrap();
+}
