@@ -131,10 +131,14 @@ fn edge_upload(cfg: &Path) -> Output {
         .unwrap()
 }
 
-/// The vehicle's finalised segments: id -> (manifest, acknowledged).
+/// The vehicle's finalised segments: id -> (manifest, acknowledged); none before the agent has
+/// made its spool.
 fn spool_segments(spool: &Path) -> BTreeMap<String, (SegmentManifest, bool)> {
     let mut out = BTreeMap::new();
-    for e in std::fs::read_dir(spool.join("segments")).unwrap() {
+    let Ok(dir) = std::fs::read_dir(spool.join("segments")) else {
+        return out;
+    };
+    for e in dir {
         let p = e.unwrap().path();
         let name = p.file_name().unwrap().to_string_lossy().to_string();
         let Some(id) = name.strip_suffix(".manifest.pb") else {
