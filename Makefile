@@ -110,8 +110,8 @@ xracer-report: setup
 	python3 scripts/splice-section xracer/README.md accuracy $(REPORT_OUT)/accuracy.md
 
 # RoadRunner against X-Racer in roadrunner/README.md: drives in ten training worlds and the
-# held-out world oak-savanna:9001, the cpu-preset model trained on them (RR_STEPS=6000 for the
-# published model, about 3 hours on this 2-core machine), scored on the held-out world.
+# held-out world oak-savanna:9001, the cpu-preset model trained on them (9,000 steps by default,
+# the published model: about an hour on this 2-core machine), scored on the held-out world.
 RESULTS_OUT ?= $(CURDIR)/out/roadrunner-results
 roadrunner-report: setup
 	cargo build --release --locked -p rr-sim -p rr-xracer -p rr-hindsight -p rr-training-jobs --bins
