@@ -1004,6 +1004,8 @@ impl GateReport {
 struct Artifact {
     dir: PathBuf,
     sha256: String,
+    /// SHA-256 of the manifest's bytes: part of the prediction cache's key.
+    manifest_sha256: String,
 }
 
 fn read_artifact(dir: &Path, role: ModelRole) -> Result<Artifact, GateError> {
@@ -1053,6 +1055,7 @@ fn read_artifact(dir: &Path, role: ModelRole) -> Result<Artifact, GateError> {
     Ok(Artifact {
         dir: dir.to_path_buf(),
         sha256: sha,
+        manifest_sha256: hindsight::eval::predictions::manifest_sha256(&bytes),
     })
 }
 
@@ -1351,6 +1354,7 @@ impl Gate {
     ) -> Result<(PathBuf, PredictionSet), GateError> {
         let name = hindsight::eval::predictions::cache_file_name(
             &artifact.sha256,
+            &artifact.manifest_sha256,
             snap.id(),
             split.name(),
         );

@@ -169,6 +169,9 @@ fn an_untrained_model_is_rejected_against_xracer_and_matches_itself_as_productio
         .join("predictions")
         .join(hindsight::eval::predictions::cache_file_name(
             &manifest.weights_sha256,
+            &hindsight::eval::predictions::manifest_sha256(
+                &std::fs::read(f.untrained.join("manifest.json")).unwrap(),
+            ),
             &f.test_id,
             "test",
         ));

@@ -83,23 +83,24 @@ fn model_predictions(
     split: Split,
 ) -> Result<PathBuf> {
     let mpath = artifact.join("manifest.json");
-    let manifest: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(&mpath)
-            .with_context(|| format!("reading the model manifest {}", mpath.display()))?,
-    )
-    .with_context(|| format!("{} is not a model manifest", mpath.display()))?;
+    let bytes = std::fs::read(&mpath)
+        .with_context(|| format!("reading the model manifest {}", mpath.display()))?;
+    let manifest: serde_json::Value = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{} is not a model manifest", mpath.display()))?;
     let Some(sha) = manifest["weights_sha256"].as_str() else {
         bail!(
             "{} has no weights_sha256; is it a model artifact?",
             mpath.display()
         );
     };
-    let out = root.join("predictions").join(format!(
-        "{}-{}-{}.safetensors",
-        &sha[..sha.len().min(16)],
-        &snap.id()[..16],
-        split.name()
-    ));
+    let out = root
+        .join("predictions")
+        .join(hindsight::eval::predictions::cache_file_name(
+            sha,
+            &hindsight::eval::predictions::manifest_sha256(&bytes),
+            snap.id(),
+            split.name(),
+        ));
     if out.is_file() {
         return Ok(out);
     }

@@ -123,16 +123,31 @@ pub fn write_prediction_set(
 }
 
 /// File name of a model's cached prediction set for one split of one snapshot,
-/// `<sha[..16]>-<snapshot[..16]>-<split>.safetensors`: `rr-eval --model` and the hub's gate keep
-/// their sets under one directory (`<dataset root>/predictions/`) by this name, so a set made by
-/// one is found by the other.
-pub fn cache_file_name(model_sha256: &str, snapshot_id: &str, split: &str) -> String {
-    let head = |s: &str| s.chars().take(16).collect::<String>();
+/// `<weights sha[..16]>-<manifest sha[..8]>-<snapshot[..16]>-<split>.safetensors`:
+/// `rr-eval --model` and the hub's gate keep their sets under one directory
+/// (`<dataset root>/predictions/`) by this name, so a set made by one is found by the other.
+/// The manifest's hash ([`manifest_sha256`]) is part of the name because the manifest's config
+/// (the median window, the heads in use) shapes the maps as much as the weights do: an artifact
+/// whose manifest changed with the same weights must not be scored on the old maps.
+pub fn cache_file_name(
+    weights_sha256: &str,
+    manifest_sha256: &str,
+    snapshot_id: &str,
+    split: &str,
+) -> String {
+    let head = |s: &str, n: usize| s.chars().take(n).collect::<String>();
     format!(
-        "{}-{}-{split}.safetensors",
-        head(model_sha256),
-        head(snapshot_id)
+        "{}-{}-{}-{split}.safetensors",
+        head(weights_sha256, 16),
+        head(manifest_sha256, 8),
+        head(snapshot_id, 16)
     )
+}
+
+/// SHA-256 of an artifact manifest's bytes as stored, lowercase hex (the second part of
+/// [`cache_file_name`]).
+pub fn manifest_sha256(manifest_bytes: &[u8]) -> String {
+    crate::dataset::sha256_hex(manifest_bytes)
 }
 
 /// A prediction set read back.
@@ -256,12 +271,31 @@ mod tests {
     fn cache_names_take_sixteen_digits_of_each_hash() {
         let sha = "0123456789abcdef0123456789abcdef";
         let snap = "fedcba9876543210fedcba9876543210";
+        let manifest = manifest_sha256(b"{}");
         assert_eq!(
-            cache_file_name(sha, snap, "test"),
-            "0123456789abcdef-fedcba9876543210-test.safetensors"
+            manifest,
+            "44136fa355b3678a1146ad16f7e8649e94fb4fc21fe77e8310c060f61caaff8a"
+        );
+        assert_eq!(
+            cache_file_name(sha, &manifest, snap, "test"),
+            "0123456789abcdef-44136fa3-fedcba9876543210-test.safetensors"
         );
         // Short ids are used whole rather than panicking on the slice.
-        assert_eq!(cache_file_name("ab", "cd", "val"), "ab-cd-val.safetensors");
+        assert_eq!(
+            cache_file_name("ab", "ef", "cd", "val"),
+            "ab-ef-cd-val.safetensors"
+        );
+    }
+
+    #[test]
+    fn a_changed_manifest_names_another_set() {
+        let sha = "0123456789abcdef0123456789abcdef";
+        let a = manifest_sha256(br#"{"config":{"median_window":5}}"#);
+        let b = manifest_sha256(br#"{"config":{"median_window":3}}"#);
+        assert_ne!(
+            cache_file_name(sha, &a, "snap", "test"),
+            cache_file_name(sha, &b, "snap", "test")
+        );
     }
 
     #[test]
