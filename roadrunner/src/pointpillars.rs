@@ -164,6 +164,21 @@ fn check_points(sample: usize, t: &Tensor) -> Result<(), PillarsError> {
     Ok(())
 }
 
+/// The points of one sample (N x 4) that [`decorate_batch`] would keep, in their input order:
+/// inside the grid and the height band, with finite coordinates and intensity. Grouping the
+/// result gives exactly the pillars of the whole scan, so a trainer that holds thousands of
+/// samples in memory can drop the rest once (about half of a scan lies outside the grid).
+pub fn points_in_grid(points: &Tensor, grid: &BevGrid) -> Result<Tensor, PillarsError> {
+    check_grid(grid)?;
+    check_points(0, points)?;
+    let p = points.f_to_kind(Kind::Double)?;
+    let rank = grid.cell_ranks(&p.f_narrow(1, 0, 3)?)?;
+    let finite = p.f_select(1, 3)?.f_isfinite()?;
+    let kept = rank.f_ge(0)?.f_logical_and(&finite)?;
+    let idx = kept.f_nonzero()?.f_view([-1])?;
+    Ok(points.f_index_select(0, &idx)?)
+}
+
 /// Groups one sample's points (N x 4 float: x, y, z, intensity in the raw scale) into pillars
 /// and decorates them; see [`decorate_batch`].
 pub fn decorate(

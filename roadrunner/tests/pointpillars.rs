@@ -8,7 +8,9 @@ mod common;
 
 use roadrunner::bev_pool::BevGrid;
 use roadrunner::config::{ModelConfig, PillarsConfig};
-use roadrunner::pointpillars::{PillarsError, PointPillars, decorate, decorate_batch};
+use roadrunner::pointpillars::{
+    PillarsError, PointPillars, decorate, decorate_batch, points_in_grid,
+};
 use tch::{Device, Kind, Tensor, nn};
 
 fn floats(t: &Tensor) -> Vec<f64> {
@@ -130,6 +132,33 @@ fn odd_grids_give_the_grid_size() {
             assert!(out.isfinite().all().int64_value(&[]) == 1);
         }
     }
+}
+
+#[test]
+fn points_in_grid_drop_only_what_the_encoder_drops() {
+    tch::manual_seed(5);
+    let (cfg, grid) = cpu();
+    let (vs, pp) = build(&cfg, grid);
+    perturb_statistics(&vs);
+    // Half of a uniform cloud over 1.5x the footprint lies outside; add heights above the band
+    // and a NaN intensity.
+    let pts = uniform_points(4000, &grid) * Tensor::from_slice(&[1.4f32, 1.4, 1.0, 1.0]);
+    let _ = pts.narrow(0, 0, 10).narrow(1, 2, 1).fill_(30.0);
+    let _ = pts.narrow(0, 10, 1).narrow(1, 3, 1).fill_(f64::NAN);
+    let kept = points_in_grid(&pts, &grid).unwrap();
+    let n = kept.size()[0];
+    assert!((1000..3000).contains(&n), "kept {n} of 4000");
+    assert_eq!(kept.kind(), Kind::Float);
+    let full = decorate(&pts, &grid, 255.0).unwrap();
+    let part = decorate(&kept, &grid, 255.0).unwrap();
+    assert_eq!(full.point_count(), n);
+    assert_eq!(floats(full.features()), floats(part.features()));
+    assert_eq!(ints(full.cells()), ints(part.cells()));
+    assert_eq!(ints(full.lengths()), ints(part.lengths()));
+    // So the encoder's output is the same to the bit.
+    let a = eval(&pp, &[pts]);
+    let b = eval(&pp, &[kept]);
+    assert_eq!(common::max_abs_diff(&a, &b), 0.0);
 }
 
 #[test]

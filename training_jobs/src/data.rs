@@ -619,13 +619,39 @@ impl SampleSet {
         options: &LoadOptions,
         progress: &mut dyn FnMut(usize, usize),
     ) -> Result<Self, DataError> {
+        let mut samples = Vec::new();
+        Self::for_each(snapshot, split, cfg, options, |sample, total| {
+            samples.push(sample);
+            progress(samples.len(), total);
+            Ok::<(), DataError>(())
+        })?;
+        tracing::debug!(
+            snapshot = snapshot.id(),
+            split = split.name(),
+            samples = samples.len(),
+            "loaded samples"
+        );
+        Ok(Self { split, samples })
+    }
+
+    /// Decodes `split` of a snapshot one sample at a time, as [`SampleSet::load`] does, and hands
+    /// each to `visit` with the number of samples in all, holding none of them: what a trainer
+    /// that keeps only a compact form of each sample needs (a whole decoded split of 30 drives
+    /// is larger than this machine's memory). Returns the number of samples visited.
+    pub fn for_each<E: From<DataError>>(
+        snapshot: &Snapshot,
+        split: Split,
+        cfg: &ModelConfig,
+        options: &LoadOptions,
+        mut visit: impl FnMut(LoadedSample, usize) -> Result<(), E>,
+    ) -> Result<usize, E> {
         let manifest = snapshot.manifest();
         let s = &manifest.settings;
         // A whole-snapshot mismatch is refused before any shard is read.
         if (s.rows as i64, s.cols as i64) != (cfg.grid_rows, cfg.grid_cols)
             || (s.resolution_m - cfg.resolution_m).abs() > 1e-9
         {
-            return Err(DataError::Snapshot {
+            return Err(E::from(DataError::Snapshot {
                 snapshot: snapshot.id().to_string(),
                 reason: format!(
                     "built with --preset {} ({} x {} cells of {} m), the model config `{}` has {} x {} of {} m: train with --preset {} or build the dataset with --preset {}",
@@ -640,7 +666,7 @@ impl SampleSet {
                     s.preset,
                     cfg.preset
                 ),
-            });
+            }));
         }
         // The split's samples, in recording and time order (as `Snapshot::refs`), with their
         // index inside the recording for the key.
@@ -653,7 +679,7 @@ impl SampleSet {
         }
         let chosen = evenly_spaced(refs.len(), options.max_samples);
         let total = chosen.len();
-        let mut samples = Vec::with_capacity(chosen.len());
+        let mut visited = 0;
         let mut shard: Option<(String, Shard)> = None;
         for i in chosen {
             let (r, index, sref) = refs[i];
@@ -666,25 +692,27 @@ impl SampleSet {
                 source: Box::new(source),
             };
             let Some(info) = rec.shards.get(sref.shard) else {
-                return Err(at(DataError::Sample {
+                return Err(E::from(at(DataError::Sample {
                     stamp_ns: sref.stamp_ns,
                     reason: format!(
                         "the manifest refers to shard {} of {}; the snapshot is damaged: rebuild it",
                         sref.shard,
                         rec.shards.len()
                     ),
-                }));
+                })));
             };
             // Consecutive samples share a shard: open (and hash-check) each one once.
             let open = match shard.take() {
                 Some((hash, opened)) if hash == info.hash => (hash, opened),
                 _ => (
                     info.hash.clone(),
-                    Shard::open(snapshot.root(), &info.hash).map_err(|e| at(e.into()))?,
+                    Shard::open(snapshot.root(), &info.hash).map_err(|e| E::from(at(e.into())))?,
                 ),
             };
             let current = &shard.insert(open).1;
-            let sample = current.sample(sref.index).map_err(|e| at(e.into()))?;
+            let sample = current
+                .sample(sref.index)
+                .map_err(|e| E::from(at(e.into())))?;
             let names = &current.header().cameras;
             let loaded = (|| {
                 check_sample(&sample, names, cfg)?;
@@ -702,17 +730,11 @@ impl SampleSet {
                     )?,
                 })
             })()
-            .map_err(at)?;
-            samples.push(loaded);
-            progress(samples.len(), total);
+            .map_err(|e| E::from(at(e)))?;
+            visited += 1;
+            visit(loaded, total)?;
         }
-        tracing::debug!(
-            snapshot = snapshot.id(),
-            split = split.name(),
-            samples = samples.len(),
-            "loaded samples"
-        );
-        Ok(Self { split, samples })
+        Ok(visited)
     }
 
     /// The split the samples come from.

@@ -17,12 +17,13 @@ use roadrunner::artifact::{
 use roadrunner::bev_pool::BevPoolPlan;
 use roadrunner::config::{Ablation, ModelConfig};
 use roadrunner::efficientnet::TrunkFeatures;
-use roadrunner::model::{ImageInput, NetInput, RoadRunnerNet};
+use roadrunner::model::{ImageInput, NetInput, PlanCache, RoadRunnerNet};
+use roadrunner::pointpillars::points_in_grid;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use tch::{Device, Tensor};
 
-use crate::data::{DataError, LoadOptions, SampleSet, TargetOptions, weighted_mse};
+use crate::data::{DataError, LoadOptions, LoadedSample, SampleSet, TargetOptions, weighted_mse};
 use crate::optim::{AdamW, AdamWConfig, OneCycle};
 use crate::validate::{ValidationError, validate};
 
@@ -268,8 +269,13 @@ pub fn train(
 
     let targets =
         TargetOptions::from_config(&cfg, snapshot.manifest().settings.confidence_threshold);
-    let load_bar = progress_bar(opts.progress, 0, "decode");
-    let set = SampleSet::load_with_progress(
+    // Each sample is decoded and reduced to what training reads in one pass, so only the
+    // compact form is ever held (the decoded split of 30 drives would not fit in memory).
+    let bar = progress_bar(opts.progress, 0, "features");
+    let mut calibration = Vec::new();
+    let mut plans = PlanCache::default();
+    let mut prepared = Vec::new();
+    SampleSet::for_each(
         &snapshot,
         Split::Train,
         &cfg,
@@ -277,34 +283,37 @@ pub fn train(
             targets,
             max_samples: opts.max_train_samples,
         },
-        &mut |done, total| {
-            load_bar.set_length(total as u64);
-            load_bar.set_position(done as u64);
+        |s, total| {
+            if prepared.is_empty() {
+                calibration = s
+                    .frame
+                    .cameras
+                    .iter()
+                    .map(|c| CameraCalibration {
+                        name: c.name.clone(),
+                        intrinsics: c.intrinsics,
+                        camera_to_base: c.camera_to_base,
+                    })
+                    .collect();
+            }
+            prepared.push(prepare_sample(&net, &s, &trunk_sha, opts, &mut plans)?);
+            bar.set_length(total as u64);
+            bar.inc(1);
+            Ok::<(), TrainError>(())
         },
     )?;
-    load_bar.finish_and_clear();
-    if set.is_empty() {
+    bar.finish_and_clear();
+    if prepared.is_empty() {
         return Err(TrainError::Options(format!(
             "snapshot {} has no training samples; build a dataset with more drives",
             snapshot.id()
         )));
     }
-    let calibration = set
-        .get(0)
-        .map(|s| {
-            s.frame
-                .cameras
-                .iter()
-                .map(|c| CameraCalibration {
-                    name: c.name.clone(),
-                    intrinsics: c.intrinsics,
-                    camera_to_base: c.camera_to_base,
-                })
-                .collect()
-        })
-        .unwrap_or_default();
-    let prepared = prepare_all(&net, &set, &trunk_sha, opts)?;
-    drop(set);
+    tracing::info!(
+        samples = prepared.len(),
+        splat_plans = plans.built,
+        "training samples prepared"
+    );
 
     // Parameters: the trainable store, plus the trunk when it is not frozen.
     let mut params: Vec<(String, Tensor)> = net
@@ -608,59 +617,55 @@ pub fn batch_indices(n: usize, batch: usize, seed: u64, step: u64) -> Vec<usize>
     out
 }
 
-/// Computes (or reads from the feature cache) every sample's trunk features and splat plan.
-fn prepare_all(
+/// One sample's trunk features (from the feature cache when there), splat plan (shared by
+/// every sample of one calibration through `plans`), the LiDAR points the pillar encoder keeps
+/// and the targets as tensors.
+fn prepare_sample(
     net: &RoadRunnerNet,
-    set: &SampleSet,
+    s: &LoadedSample,
     trunk_sha: &str,
     opts: &TrainOptions,
-) -> Result<Vec<Prepared>, TrainError> {
+    plans: &mut PlanCache,
+) -> Result<Prepared, TrainError> {
     let cfg = net.config();
     let device = net.device();
-    let bar = progress_bar(opts.progress, set.len() as u64, "features");
-    let mut out = Vec::with_capacity(set.len());
     let (rows, cols) = (cfg.grid_rows, cfg.grid_cols);
-    for i in 0..set.len() {
-        let Some(s) = set.get(i) else { continue };
-        let (input, _) = net.prepare(std::slice::from_ref(&s.frame))?;
-        let NetInput {
-            images,
-            mut plans,
-            mut points,
-            prior,
-            ..
-        } = input;
-        let images = match images {
-            None => PreparedImages::None,
-            Some(ImageInput::Features(f)) => PreparedImages::Features(f.reduction_4, f.reduction_5),
-            Some(ImageInput::Images(img)) if !cfg.ablation.frozen_trunk => {
-                PreparedImages::Images(img)
-            }
-            Some(ImageInput::Images(img)) => {
-                let f = cached_features(net, &img, trunk_sha, opts.feature_cache.as_deref())?;
-                PreparedImages::Features(f.reduction_4, f.reduction_5)
-            }
-        };
-        let t = &s.targets;
-        let grid = |v: &[f32]| -> Result<Tensor, TrainError> {
-            Ok(Tensor::f_from_slice(v)?
-                .f_view([1, 1, rows, cols])?
-                .f_to_device(device)?)
-        };
-        out.push(Prepared {
-            images,
-            plan: plans.remove(0),
-            points: points.remove(0),
-            prior,
-            elevation: grid(&t.elevation)?,
-            traversability: grid(&t.traversability)?,
-            elevation_weight: grid(&t.elevation_weight)?,
-            traversability_weight: grid(&t.traversability_weight)?,
-        });
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-    Ok(out)
+    let (input, _) = net.prepare_cached(std::slice::from_ref(&s.frame), plans)?;
+    let NetInput {
+        images,
+        mut plans,
+        mut points,
+        prior,
+        ..
+    } = input;
+    let images = match images {
+        None => PreparedImages::None,
+        Some(ImageInput::Features(f)) => PreparedImages::Features(f.reduction_4, f.reduction_5),
+        Some(ImageInput::Images(img)) if !cfg.ablation.frozen_trunk => PreparedImages::Images(img),
+        Some(ImageInput::Images(img)) => {
+            let f = cached_features(net, &img, trunk_sha, opts.feature_cache.as_deref())?;
+            PreparedImages::Features(f.reduction_4, f.reduction_5)
+        }
+    };
+    // About half of a merged scan lies outside the grid; the encoder would drop it every step.
+    let points = points_in_grid(&points.remove(0), &cfg.grid())
+        .map_err(roadrunner::model::ModelError::from)?;
+    let t = &s.targets;
+    let grid = |v: &[f32]| -> Result<Tensor, TrainError> {
+        Ok(Tensor::f_from_slice(v)?
+            .f_view([1, 1, rows, cols])?
+            .f_to_device(device)?)
+    };
+    Ok(Prepared {
+        images,
+        plan: plans.remove(0),
+        points,
+        prior,
+        elevation: grid(&t.elevation)?,
+        traversability: grid(&t.traversability)?,
+        elevation_weight: grid(&t.elevation_weight)?,
+        traversability_weight: grid(&t.traversability_weight)?,
+    })
 }
 
 /// The trunk features of one sample's images, from the cache directory when present: the key
