@@ -109,9 +109,10 @@ xracer-report: setup
 	  --out $(REPORT_OUT)/accuracy.md
 	python3 scripts/splice-section xracer/README.md accuracy $(REPORT_OUT)/accuracy.md
 
-# RoadRunner against X-Racer in roadrunner/README.md: drives in ten training worlds and the
-# held-out world oak-savanna:9001, the cpu-preset model trained on them (9,000 steps by default,
-# the published model: about an hour on this 2-core machine), scored on the held-out world.
+# RoadRunner against X-Racer in roadrunner/README.md: drives in 25 training worlds and the
+# held-out world oak-savanna:9001, the cpu-preset model trained on them (12,000 steps and 3,000
+# more from its weights by default, the published model: about 2.5 hours on this 2-core machine,
+# most of it recording, trunk features and training), scored on the held-out world.
 RESULTS_OUT ?= $(CURDIR)/out/roadrunner-results
 roadrunner-report: setup
 	cargo build --release --locked -p rr-sim -p rr-xracer -p rr-hindsight -p rr-training-jobs --bins
