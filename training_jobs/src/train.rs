@@ -618,19 +618,19 @@ pub fn batch_indices(n: usize, batch: usize, seed: u64, step: u64) -> Vec<usize>
 }
 
 /// One sample's trunk features (from the feature cache when there), splat plan (shared by
-/// every sample of one calibration through `plans`), the LiDAR points the pillar encoder keeps
-/// and the targets as tensors.
+/// consecutive samples of one calibration through `plan_cache`), the LiDAR points the pillar
+/// encoder keeps and the targets as tensors.
 fn prepare_sample(
     net: &RoadRunnerNet,
     s: &LoadedSample,
     trunk_sha: &str,
     opts: &TrainOptions,
-    plans: &mut PlanCache,
+    plan_cache: &mut PlanCache,
 ) -> Result<Prepared, TrainError> {
     let cfg = net.config();
     let device = net.device();
     let (rows, cols) = (cfg.grid_rows, cfg.grid_cols);
-    let (input, _) = net.prepare_cached(std::slice::from_ref(&s.frame), plans)?;
+    let (input, _) = net.prepare_cached(std::slice::from_ref(&s.frame), plan_cache)?;
     let NetInput {
         images,
         mut plans,
