@@ -273,7 +273,7 @@ pub fn train(
     // compact form is ever held (the decoded split of 30 drives would not fit in memory).
     let bar = progress_bar(opts.progress, 0, "features");
     let mut calibration = Vec::new();
-    let mut plans = PlanCache::default();
+    let mut plan_cache = PlanCache::default();
     let mut prepared = Vec::new();
     SampleSet::for_each(
         &snapshot,
@@ -296,7 +296,7 @@ pub fn train(
                     })
                     .collect();
             }
-            prepared.push(prepare_sample(&net, &s, &trunk_sha, opts, &mut plans)?);
+            prepared.push(prepare_sample(&net, &s, &trunk_sha, opts, &mut plan_cache)?);
             bar.set_length(total as u64);
             bar.inc(1);
             Ok::<(), TrainError>(())
@@ -311,7 +311,7 @@ pub fn train(
     }
     tracing::info!(
         samples = prepared.len(),
-        splat_plans = plans.built,
+        splat_plans = plan_cache.built,
         "training samples prepared"
     );
 
