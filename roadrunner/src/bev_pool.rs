@@ -216,6 +216,18 @@ impl BevPoolPlan {
         Self::from_ranks(&ranks, grid.rows, grid.cols)
     }
 
+    /// The cell rank of each of the N points the plan was built for (−1 for a dropped point):
+    /// [`BevPoolPlan::from_ranks`] rebuilds exactly this plan from it, so a plan can be stored
+    /// as one vector and rebuilt without trusting stored intervals.
+    pub fn cell_ranks(&self) -> Result<Tensor, PoolError> {
+        let device = self.order.device();
+        let ranks = Tensor::f_full([self.points], -1, (Kind::Int64, device))?;
+        let per_point =
+            self.cells
+                .f_repeat_interleave_self_tensor(&self.lengths, 0, self.order.size()[0])?;
+        Ok(ranks.f_index_put(&[Some(&self.order)], &per_point, false)?)
+    }
+
     /// The same plan on another device.
     pub fn to_device(&self, device: Device) -> Result<Self, PoolError> {
         Ok(BevPoolPlan {

@@ -39,6 +39,29 @@ fn unsorted_ranks_and_dropped_points() {
 }
 
 /// Random features B x N x C and ranks N with about 10 % outside the grid.
+#[test]
+fn a_plan_rebuilds_exactly_from_its_cell_ranks() {
+    let ranks = Tensor::from_slice(&[9i64, 3, -1, 7, 3, 10]);
+    let plan = BevPoolPlan::from_ranks(&ranks, 2, 5).unwrap();
+    // Out-of-grid points come back as −1, kept ones with their rank.
+    assert_eq!(ints(&plan.cell_ranks().unwrap()), [9, 3, -1, 7, 3, -1]);
+    let (rows, cols) = (40, 30);
+    let ranks = Tensor::randint_low(-50, rows * cols + 50, [5000], (Kind::Int64, Device::Cpu));
+    let plan = BevPoolPlan::from_ranks(&ranks, rows, cols).unwrap();
+    let back = BevPoolPlan::from_ranks(&plan.cell_ranks().unwrap(), rows, cols).unwrap();
+    assert_eq!(back.points(), 5000);
+    for (a, b) in [
+        (plan.order(), back.order()),
+        (plan.starts(), back.starts()),
+        (plan.lengths(), back.lengths()),
+        (plan.cells(), back.cells()),
+    ] {
+        assert_eq!(ints(a), ints(b));
+    }
+    let empty = BevPoolPlan::from_ranks(&Tensor::from_slice(&[-1i64, 99]), 2, 5).unwrap();
+    assert_eq!(ints(&empty.cell_ranks().unwrap()), [-1, -1]);
+}
+
 fn random_case(device: Device, n: i64, rows: i64, cols: i64) -> (Tensor, Tensor) {
     let ranks = Tensor::randint_low(-(rows * cols) / 10, rows * cols, [n], (Kind::Int64, device));
     let feats = Tensor::randn([2, n, 16], (Kind::Float, device));

@@ -83,6 +83,14 @@ pub enum TrainError {
         /// What went wrong and what to do.
         problem: String,
     },
+    /// The on-disk sample store could not be written or read.
+    #[error("sample store {path}: {problem}")]
+    SampleStore {
+        /// The path.
+        path: PathBuf,
+        /// What went wrong and what to do.
+        problem: String,
+    },
     /// libtorch reported an error.
     #[error("training: libtorch: {0}")]
     Torch(#[from] tch::TchError),
@@ -119,6 +127,12 @@ pub struct TrainOptions {
     pub trunk_weights: PathBuf,
     /// Directory for cached trunk features (`None`: in memory only).
     pub feature_cache: Option<PathBuf>,
+    /// Hold the prepared training samples in a scratch directory made under this one (removed
+    /// when the job ends) and read each batch back from it, instead of holding them in memory:
+    /// about 1.4 MB per sample at the `cpu` preset, so 25 drives' 12,000 samples are the most
+    /// a 24 GB machine holds in memory. `None`: in memory. The weights are the same either way.
+    #[serde(default)]
+    pub sample_store: Option<PathBuf>,
     /// Show a progress bar.
     pub progress: bool,
     /// Stop after this step with a checkpoint ([`TrainError::Interrupted`]), as a preempted job
@@ -148,6 +162,7 @@ impl TrainOptions {
             divergence_factor: 50.0,
             trunk_weights,
             feature_cache: None,
+            sample_store: None,
             progress: false,
             stop_after: None,
             init_from: None,
@@ -221,6 +236,218 @@ struct Progress {
 
 const CHECKPOINT_DIR: &str = "checkpoint";
 
+impl Prepared {
+    /// The same sample sharing its tensors.
+    fn shallow_clone(&self) -> Prepared {
+        Prepared {
+            images: match &self.images {
+                PreparedImages::None => PreparedImages::None,
+                PreparedImages::Images(t) => PreparedImages::Images(t.shallow_clone()),
+                PreparedImages::Features(a, b) => {
+                    PreparedImages::Features(a.shallow_clone(), b.shallow_clone())
+                }
+            },
+            plan: self.plan.shallow_clone(),
+            points: self.points.shallow_clone(),
+            prior: self.prior.shallow_clone(),
+            elevation: self.elevation.shallow_clone(),
+            traversability: self.traversability.shallow_clone(),
+            elevation_weight: self.elevation_weight.shallow_clone(),
+            traversability_weight: self.traversability_weight.shallow_clone(),
+        }
+    }
+
+    /// Named CPU tensors for the sample store; the plan travels as its cell ranks.
+    fn to_named(&self) -> Result<Vec<(&'static str, Tensor)>, TrainError> {
+        let cpu = |t: &Tensor| t.f_to_device(Device::Cpu);
+        let mut v = vec![
+            (
+                "plan_ranks",
+                cpu(&self.plan.cell_ranks().map_err(model_err)?)?,
+            ),
+            ("points", cpu(&self.points)?),
+            ("prior", cpu(&self.prior)?),
+            ("elevation", cpu(&self.elevation)?),
+            ("traversability", cpu(&self.traversability)?),
+            ("elevation_weight", cpu(&self.elevation_weight)?),
+            ("traversability_weight", cpu(&self.traversability_weight)?),
+        ];
+        match &self.images {
+            PreparedImages::None => {}
+            PreparedImages::Images(t) => v.push(("images", cpu(t)?)),
+            PreparedImages::Features(a, b) => {
+                v.push(("reduction_4", cpu(a)?));
+                v.push(("reduction_5", cpu(b)?));
+            }
+        }
+        Ok(v)
+    }
+
+    /// The inverse of [`Prepared::to_named`], onto `device`.
+    fn from_named(
+        named: Vec<(String, Tensor)>,
+        rows: i64,
+        cols: i64,
+        device: Device,
+    ) -> Result<Prepared, String> {
+        let mut map: std::collections::HashMap<String, Tensor> = named.into_iter().collect();
+        let mut take = |k: &str| -> Result<Option<Tensor>, String> {
+            map.remove(k)
+                .map(|t| t.f_to_device(device).map_err(|e| e.to_string()))
+                .transpose()
+        };
+        let mut need = |k: &str| -> Result<Tensor, String> {
+            take(k)?.ok_or_else(|| format!("no tensor {k}"))
+        };
+        let ranks = need("plan_ranks")?;
+        let plan = BevPoolPlan::from_ranks(&ranks, rows, cols).map_err(|e| e.to_string())?;
+        let (points, prior) = (need("points")?, need("prior")?);
+        let (elevation, traversability) = (need("elevation")?, need("traversability")?);
+        let elevation_weight = need("elevation_weight")?;
+        let traversability_weight = need("traversability_weight")?;
+        let images = match (take("images")?, take("reduction_4")?, take("reduction_5")?) {
+            (None, None, None) => PreparedImages::None,
+            (Some(t), None, None) => PreparedImages::Images(t),
+            (None, Some(a), Some(b)) => PreparedImages::Features(a, b),
+            _ => return Err("inconsistent image tensors".into()),
+        };
+        Ok(Prepared {
+            images,
+            plan,
+            points,
+            prior,
+            elevation,
+            traversability,
+            elevation_weight,
+            traversability_weight,
+        })
+    }
+}
+
+fn model_err(e: roadrunner::bev_pool::PoolError) -> TrainError {
+    TrainError::Model(roadrunner::model::ModelError::Lift(e.into()))
+}
+
+/// Where a job holds its prepared training samples for the length of the run.
+enum SampleStore {
+    /// All in memory (the default).
+    Memory(Vec<Prepared>),
+    /// One safetensors file per sample in a scratch directory the job owns (removed on drop,
+    /// whether the job finishes or fails), read back per batch: training sets larger than memory.
+    Disk {
+        dir: tempfile::TempDir,
+        len: usize,
+        rows: i64,
+        cols: i64,
+        device: Device,
+        bytes: u64,
+    },
+}
+
+impl SampleStore {
+    fn new(parent: Option<&Path>, cfg: &ModelConfig, device: Device) -> Result<Self, TrainError> {
+        let Some(parent) = parent else {
+            return Ok(SampleStore::Memory(Vec::new()));
+        };
+        let err = |e: std::io::Error| TrainError::SampleStore {
+            path: parent.to_path_buf(),
+            problem: format!("{e}; give --sample-store a writable directory"),
+        };
+        std::fs::create_dir_all(parent).map_err(err)?;
+        let dir = tempfile::Builder::new()
+            .prefix("rr-train-samples-")
+            .tempdir_in(parent)
+            .map_err(err)?;
+        Ok(SampleStore::Disk {
+            dir,
+            len: 0,
+            rows: cfg.grid_rows,
+            cols: cfg.grid_cols,
+            device,
+            bytes: 0,
+        })
+    }
+
+    fn sample_path(dir: &Path, i: usize) -> PathBuf {
+        dir.join(format!("sample-{i:07}.safetensors"))
+    }
+
+    fn push(&mut self, p: Prepared) -> Result<(), TrainError> {
+        match self {
+            SampleStore::Memory(v) => v.push(p),
+            SampleStore::Disk {
+                dir, len, bytes, ..
+            } => {
+                let path = Self::sample_path(dir.path(), *len);
+                p.to_named()
+                    .and_then(|named| Ok(Tensor::write_safetensors(&named, &path)?))
+                    .map_err(|e| TrainError::SampleStore {
+                        path: path.clone(),
+                        problem: format!("writing a sample: {e}; is the disk full?"),
+                    })?;
+                *bytes += std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+                *len += 1;
+            }
+        }
+        Ok(())
+    }
+
+    fn len(&self) -> usize {
+        match self {
+            SampleStore::Memory(v) => v.len(),
+            SampleStore::Disk { len, .. } => *len,
+        }
+    }
+
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn describe(&self) -> String {
+        match self {
+            SampleStore::Memory(_) => "memory".into(),
+            SampleStore::Disk {
+                dir, bytes, len, ..
+            } => format!(
+                "{} ({:.1} MB per sample)",
+                dir.path().display(),
+                *bytes as f64 / (*len).max(1) as f64 / 1e6
+            ),
+        }
+    }
+
+    /// The samples at `idx`, in that order.
+    fn pick(&self, idx: &[usize]) -> Result<Vec<Prepared>, TrainError> {
+        idx.iter()
+            .map(|&i| match self {
+                SampleStore::Memory(v) => v
+                    .get(i)
+                    .map(Prepared::shallow_clone)
+                    .ok_or_else(|| TrainError::Options(format!("no training sample {i}"))),
+                SampleStore::Disk {
+                    dir,
+                    rows,
+                    cols,
+                    device,
+                    ..
+                } => {
+                    let path = Self::sample_path(dir.path(), i);
+                    Tensor::read_safetensors(&path)
+                        .map_err(|e| e.to_string())
+                        .and_then(|named| Prepared::from_named(named, *rows, *cols, *device))
+                        .map_err(|problem| TrainError::SampleStore {
+                            path,
+                            problem: format!(
+                                "reading a sample back: {problem}; the job's scratch \
+                                 directory must not be touched while it runs"
+                            ),
+                        })
+                }
+            })
+            .collect()
+    }
+}
+
 /// The result of a job.
 #[derive(Debug)]
 pub struct TrainOutcome {
@@ -274,7 +501,7 @@ pub fn train(
     let bar = progress_bar(opts.progress, 0, "features");
     let mut calibration = Vec::new();
     let mut plan_cache = PlanCache::default();
-    let mut prepared = Vec::new();
+    let mut prepared = SampleStore::new(opts.sample_store.as_deref(), &cfg, device)?;
     SampleSet::for_each(
         &snapshot,
         Split::Train,
@@ -296,7 +523,7 @@ pub fn train(
                     })
                     .collect();
             }
-            prepared.push(prepare_sample(&net, &s, &trunk_sha, opts, &mut plan_cache)?);
+            prepared.push(prepare_sample(&net, &s, &trunk_sha, opts, &mut plan_cache)?)?;
             bar.set_length(total as u64);
             bar.inc(1);
             Ok::<(), TrainError>(())
@@ -312,6 +539,7 @@ pub fn train(
     tracing::info!(
         samples = prepared.len(),
         splat_plans = plan_cache.built,
+        store = prepared.describe(),
         "training samples prepared"
     );
 
@@ -379,7 +607,7 @@ pub fn train(
     while progress.step < opts.steps {
         let step = progress.step;
         let batch = batch_indices(n, opts.batch_size, opts.seed, step);
-        let input = batch_input(&prepared, &batch)?;
+        let input = batch_input(&prepared.pick(&batch)?)?;
         let (out_maps, _) = net.forward_t(&input.0, true)?;
         let lt = weighted_mse(
             &out_maps.traversability,
@@ -755,19 +983,15 @@ struct BatchTargets {
     traversability_weight: Tensor,
 }
 
-fn batch_input(
-    prepared: &[Prepared],
-    idx: &[usize],
-) -> Result<(NetInput, BatchTargets), TrainError> {
-    let pick: Vec<&Prepared> = idx.iter().filter_map(|&i| prepared.get(i)).collect();
+fn batch_input(pick: &[Prepared]) -> Result<(NetInput, BatchTargets), TrainError> {
     let cat = |f: &dyn Fn(&Prepared) -> &Tensor| -> Result<Tensor, TrainError> {
-        let v: Vec<&Tensor> = pick.iter().map(|p| f(p)).collect();
+        let v: Vec<&Tensor> = pick.iter().map(f).collect();
         Ok(Tensor::f_cat(&v, 0)?)
     };
     let images = match pick.first().map(|p| &p.images) {
         Some(PreparedImages::Features(..)) => {
             let (mut a, mut b) = (Vec::new(), Vec::new());
-            for p in &pick {
+            for p in pick {
                 if let PreparedImages::Features(r4, r5) = &p.images {
                     a.push(r4);
                     b.push(r5);

@@ -88,6 +88,37 @@ fn an_interrupted_job_resumes_to_the_same_weights() {
 }
 
 #[test]
+fn a_job_holding_its_samples_on_disk_trains_to_the_same_weights() {
+    let d = dataset();
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let store = tempfile::tempdir().unwrap();
+    let o = options(4);
+    let in_memory = train(&d.root, &d.id, a.path(), &o, Device::Cpu).unwrap();
+    let mut on_disk = o.clone();
+    on_disk.sample_store = Some(store.path().join("scratch"));
+    let from_disk = train(&d.root, &d.id, b.path(), &on_disk, Device::Cpu).unwrap();
+    let (ma, mb) = (&in_memory.manifest, &from_disk.manifest);
+    for (x, y) in ma.training.curve.iter().zip(&mb.training.curve) {
+        assert_eq!(x.loss, y.loss, "step {}", x.step);
+    }
+    assert_eq!(ma.weights_sha256, mb.weights_sha256);
+    // The job's scratch directory is gone once it ends; the directory it was made in stays.
+    let left: Vec<_> = std::fs::read_dir(store.path().join("scratch"))
+        .unwrap()
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+    // A store that cannot be made is refused up front, naming the path.
+    let file = store.path().join("a-file");
+    std::fs::write(&file, b"x").unwrap();
+    let mut bad = o.clone();
+    bad.sample_store = Some(file.clone());
+    let c = tempfile::tempdir().unwrap();
+    let err = train(&d.root, &d.id, c.path(), &bad, Device::Cpu).unwrap_err();
+    assert!(matches!(err, TrainError::SampleStore { .. }), "{err:?}");
+    assert!(err.to_string().contains("a-file"), "{err}");
+}
+
+#[test]
 fn a_diverging_job_stops_and_keeps_its_last_good_checkpoint() {
     let d = dataset();
     let out = tempfile::tempdir().unwrap();

@@ -138,6 +138,10 @@ struct FitArgs {
     /// Directory caching the frozen trunk's features between jobs.
     #[arg(long)]
     feature_cache: Option<PathBuf>,
+    /// Hold the prepared training samples in a scratch directory under this one instead of in
+    /// memory (about 1.4 MB per sample at the cpu preset; for sets larger than memory).
+    #[arg(long)]
+    sample_store: Option<PathBuf>,
     /// cpu, cuda or auto.
     #[arg(long, default_value = "auto")]
     device: String,
@@ -176,6 +180,7 @@ fn options(a: &FitArgs, ablation: &str) -> TrainOptions {
     o.max_val_samples = a.max_val_samples;
     o.checkpoint_every = a.checkpoint_every;
     o.feature_cache = a.feature_cache.clone();
+    o.sample_store = a.sample_store.clone();
     o.log_every = (a.steps / 50).clamp(1, 50);
     o.progress = true;
     o
