@@ -226,11 +226,45 @@ impl ParameterCounts {
     }
 }
 
+/// Held while a network is built: initialisation draws from libtorch's one process-wide
+/// generator, so a seeded build must not interleave with another thread's build (parallel tests
+/// gave two jobs of the same seed different initial weights).
+static BUILD: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn build_lock() -> std::sync::MutexGuard<'static, ()> {
+    // A panic in another build leaves nothing half-done that this one reads.
+    BUILD
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 impl RoadRunnerNet {
     /// Builds the network on `device`; the trunk loads `trunk_weights` (project format) or is
     /// random when `None` (tests, parameter counts). The trunk is frozen unless the config's
     /// ablation says otherwise.
     pub fn new(
+        cfg: &ModelConfig,
+        trunk_weights: Option<&Path>,
+        device: Device,
+    ) -> Result<Self, ModelError> {
+        let _build = build_lock();
+        Self::build(cfg, trunk_weights, device)
+    }
+
+    /// [`RoadRunnerNet::new`] with libtorch's generator seeded with `seed` first: the same seed
+    /// gives the same initial weights whatever other threads of the process build meanwhile.
+    pub fn new_seeded(
+        cfg: &ModelConfig,
+        trunk_weights: Option<&Path>,
+        device: Device,
+        seed: i64,
+    ) -> Result<Self, ModelError> {
+        let _build = build_lock();
+        tch::manual_seed(seed);
+        Self::build(cfg, trunk_weights, device)
+    }
+
+    fn build(
         cfg: &ModelConfig,
         trunk_weights: Option<&Path>,
         device: Device,

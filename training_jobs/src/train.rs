@@ -481,8 +481,8 @@ pub fn train(
         .map(|b| format!("{b:02x}"))
         .collect();
     let mut key = format!("{}|{arch}", opts.resume_key(snapshot.id()));
-    tch::manual_seed(opts.seed as i64);
-    let mut net = RoadRunnerNet::new(&cfg, Some(&opts.trunk_weights), device)?;
+    let mut net =
+        RoadRunnerNet::new_seeded(&cfg, Some(&opts.trunk_weights), device, opts.seed as i64)?;
     let (trunk_sha, _) = file_sha256(&opts.trunk_weights)?;
     let init_from = match &opts.init_from {
         Some(dir) => {
