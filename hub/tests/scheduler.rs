@@ -86,8 +86,12 @@ fn config(max_attempts: u32) -> SchedulerConfig {
     }
 }
 
+/// Opens through the registry's opener, which waits for a just-dropped handle's lock (sled
+/// releases it from its flusher thread, after the drop returns).
 fn open_db(dir: &Path) -> sled::Db {
-    sled::Config::new().path(dir.join("db")).open().unwrap()
+    model_registry::sled_open::open_after_crash(&dir.join("db"))
+        .unwrap()
+        .0
 }
 
 fn local(db: &sled::Db, dir: &Path, cfg: SchedulerConfig) -> Scheduler {
